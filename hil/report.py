@@ -44,22 +44,33 @@ def print_summary(s: dict, title: str = "hil", console: Console | None = None) -
     )
     nodes = s.get("nodes") or []
     if nodes and any(n.get("lateness_us", {}).get("p50") is not None for n in nodes):
-        nt = Table(title="nodes")
-        for c in ("node", "pid", "cycles", "lateness p50/p99/max (us)", "wake p50/p99 (us)", "exec p50/p99 (us)",
-                  "misses", "late", "lost"):
-            nt.add_column(c, justify="right")
+        # Two narrow tables rather than one wide one: at 80 columns rich would cut a wide table's
+        # cells to "superv…" and "latene…". Each fits 80 columns even with 5-digit times.
+        nt = Table(title="nodes: times (us)")
+        nt.add_column("node", no_wrap=True, min_width=max(len(n["name"]) for n in nodes))
+        for c in ("lateness p50/p99/max", "wake p50/p99", "exec p50/p99"):
+            nt.add_column(c, justify="right", overflow="fold")
+        ft = Table(title="nodes: cycles and frames")
+        ft.add_column("node", no_wrap=True, min_width=max(len(n["name"]) for n in nodes))
+        for c in ("pid", "cycles", "misses", "late", "lost"):
+            ft.add_column(c, justify="right", overflow="fold")
         for n in nodes:
             la, ex, wk = n.get("lateness_us", {}), n.get("exec_us", {}), n.get("wake_lateness_us") or {}
             nt.add_row(
-                n["name"], str(n.get("pid", "-")), str(n.get("cycles", "-")),
+                n["name"],
                 "/".join(_f(la.get(k), "{:.0f}") for k in ("p50", "p99", "max")),
                 "/".join(_f(wk.get(k), "{:.0f}") for k in ("p50", "p99")),
-                "/".join(_f(ex.get(k)) for k in ("p50", "p99")),
+                "/".join(_f(ex.get(k), "{:.1f}" if (ex.get(k) or 0) < 100 else "{:.0f}") for k in ("p50", "p99")),
+            )
+            ft.add_row(
+                n["name"], str(n.get("pid", "-")), str(n.get("cycles", "-")),
                 str(n.get("misses", 0)), str(n.get("late_frames", 0)), str(n.get("lost_frames", 0)),
             )
         con.print(nt)
+        con.print(ft)
+    period = s.get("period_s", 0.002)
     for bus, ld in (s.get("bus") or {}).items():
         rate = f"{ld['bitrate'] / 1e6:g} Mbit/s" + (f" / FD {ld['data_bitrate'] / 1e6:g} Mbit/s"
                                                     if ld.get("data_bitrate") else "")
         con.print(f"bus {bus} ({rate}): load mean {100 * ld['mean']:.1f} %, p99 {100 * ld['p99']:.1f} %, "
-                  f"max {100 * ld['max']:.1f} % of the 2 ms cycle")
+                  f"max {100 * ld['max']:.1f} % of the {1e3 * period:g} ms cycle")
