@@ -17,8 +17,33 @@ from hil.bus.netns import enter_private_netns
 
 @pytest.fixture(scope="session")
 def private_netns() -> bool:
-    """Run multicast tests in a private network namespace when root (True), else on 127.0.0.1 (False)."""
-    return enter_private_netns()
+    """Run multicast tests in a private network namespace when root (True), else on 127.0.0.1 (False).
+
+    As root the namespace is required: if it cannot be entered, or is not what it claims (only lo, every
+    route via lo, 224.0.0.0/4 among them), every test that uses this fixture fails instead of running on
+    the host's network.
+    """
+    import socket
+
+    isolated = enter_private_netns()
+    if os.geteuid() != 0:
+        return isolated
+    if not isolated:
+        pytest.fail("root, but could not enter a private network namespace (the hil.bus log says why); "
+                    "refusing to run multicast tests on the host's network", pytrace=False)
+    problems = []
+    names = [name for _, name in socket.if_nameindex()]
+    if names != ["lo"]:
+        problems.append(f"interfaces {names}, not only lo")
+    with open("/proc/net/route") as f:
+        rows = [line.split() for line in f.readlines()[1:]]
+    if any(r[0] != "lo" for r in rows):
+        problems.append(f"routes via {sorted({r[0] for r in rows} - {'lo'})}")
+    if not any(r[0] == "lo" and r[1] == "000000E0" and r[7] == "000000F0" for r in rows):
+        problems.append("no route 224.0.0.0/4 dev lo")
+    if problems:
+        pytest.fail(f"the private network namespace is not isolated: {'; '.join(problems)}", pytrace=False)
+    return isolated
 
 
 # -- the multi-process stack ---------------------------------------------------------------------------
