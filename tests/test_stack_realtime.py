@@ -1,0 +1,44 @@
+"""The realtime stack delivers its torques on time: an assertion that can fail.
+
+tests/test_stack.py's realtime test only checks that the figures are reported; on this 2-core VM the
+stack misses most 1 ms deadlines at the 2 ms period (README, "Figures"). Here the period and the deadline
+are generous enough for the machine (20 ms and 15 ms) and the test asserts zero misses, so a stack that
+loses or delays torques in realtime mode fails it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.stack
+
+
+def _diag(out: Path) -> str:
+    parts = []
+    for f in [out.parent / f"{out.name}.stdout.txt", *sorted((out / "logs").glob("*.log"))]:
+        if f.exists() and f.stat().st_size:
+            parts.append(f"--- {f.name}\n{f.read_text(errors='replace')[-3000:]}")
+    return "\n".join(parts)
+
+
+def test_realtime_torques_are_on_time_at_a_generous_period(stack_runner, tmp_path: Path) -> None:
+    # Issue 7 (realtime) will tighten this to the paper's figures: a 2 ms period and a 1 ms deadline.
+    out = tmp_path / "rt20"
+    over = {
+        "run.trajectory": "step", "trajectory.step_duration_s": 1.0,
+        "run.period_s": 0.02, "timing.deadline_us": 15000.0,
+        # RK4 over a 20 ms period: the 0.3 ms amplifier lag needs h <= 0.83 ms, so at least 24 substeps.
+        "plant.substeps": 32,
+    }
+    rc, s = stack_runner(over, out, mode="realtime")
+    assert rc == 0, _diag(out)
+    n = 51
+    assert s["mode"] == "realtime" and s["cycles"] == n and s["period_s"] == 0.02 and s["complete"] is True
+    d = s["deadline"]
+    assert d["applies"] is True and d["deadline_us"] == 15000.0
+    assert d["cycles_run"] == n and d["cycles"] == n  # every cycle ran and got its torque command
+    late = {nd["name"]: nd["misses"] for nd in s["nodes"] if nd["misses"]}
+    assert d["misses"] == 0 and d["joint_misses"] == [0] * 6 and not late, (d, late, _diag(out))
+    assert d["torque_latency_us"]["max"] < d["deadline_us"]
