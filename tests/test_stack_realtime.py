@@ -3,7 +3,7 @@
 tests/test_stack.py's realtime test only checks that the figures are reported; on this 2-core VM the
 stack misses most 1 ms deadlines at the 2 ms period (README, "Figures"). Here the period and the deadline
 are generous enough for the machine (20 ms and 15 ms) and the test asserts zero misses, so a stack that
-loses or delays torques in realtime mode fails it.
+loses or delays torques in realtime mode fails it. The nodes run at SCHED_FIFO when the tests run as root.
 """
 
 from __future__ import annotations
@@ -31,6 +31,10 @@ def test_realtime_torques_are_on_time_at_a_generous_period(stack_runner, tmp_pat
         "run.period_s": 0.02, "timing.deadline_us": 15000.0,
         # RK4 over a 20 ms period: the 0.3 ms amplifier lag needs h <= 0.83 ms, so at least 24 substeps.
         "plant.substeps": 32,
+        # The nodes at SCHED_FIFO (as root), as a realtime controller would run: the VM is shared, and at
+        # SCHED_OTHER other processes' load alone made 3 of 10 runs here miss a 15 ms deadline (with FIFO,
+        # 1 of 10, under a load average of 7-11 on the 2 vCPUs, from a system-wide stall of 30-60 ms).
+        "timing.sched_fifo": True,
     }
     rc, s = stack_runner(over, out, mode="realtime")
     assert rc == 0, _diag(out)
