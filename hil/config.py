@@ -127,9 +127,11 @@ class PlantSection(_Strict):
 
 
 class TimingSection(_Strict):
-    # lockstep judges deadlines on a virtual timeline: frame times on the bus plus
-    # these compute times ("modeled"), or the compute times measured in the run.
-    compute_model: Literal["modeled", "measured"] = "modeled"
+    # The coprocessor's compute time. "modeled": dynamics_compute_us (plus jitter); lockstep puts it
+    # on its virtual timeline, realtime holds the torques until it has passed (a slow Marinc).
+    # "measured": the compute time measured in the run. "auto": modeled in lockstep, so that its
+    # results are reproducible, and measured in realtime, so that nothing is added to the real path.
+    compute_model: Literal["auto", "modeled", "measured"] = "auto"
     dynamics_compute_us: float = Field(150.0, ge=0.0, le=100_000.0)
     dynamics_jitter_us: float = Field(0.0, ge=0.0, le=100_000.0)
     joint_compute_us: float = Field(30.0, ge=0.0, le=100_000.0)
@@ -138,7 +140,12 @@ class TimingSection(_Strict):
     heartbeat_timeout_s: float = Field(2.0, gt=0.0, le=600.0)
     start_timeout_s: float = Field(60.0, gt=0.0, le=600.0)
     gc_freeze: bool = True
-    sched_fifo: bool = False
+    # Realtime: SCHED_FIFO at the process table's priorities. "auto" uses it where the OS permits it
+    # (root, or CAP_SYS_NICE) and says in the summary which it got; lockstep always runs SCHED_OTHER.
+    sched_fifo: bool | Literal["auto"] = "auto"
+    # Realtime: the supervisor sleeps to this long before a release, then spins to it. Under
+    # SCHED_FIFO the sleep alone is punctual; under SCHED_OTHER 300 us helps (measured-here.md).
+    spin_us: float = Field(0.0, ge=0.0, le=2000.0)
 
 
 class BusSection(_Strict):

@@ -1,18 +1,32 @@
-"""What every node shares: frames in and out, a heartbeat, timing statistics.
+"""What every node shares: frames in and out, timers, a heartbeat, timing statistics.
 
-A node is pure logic (Drake's systems): it is fed one decoded frame at a time with
-the time it arrived, and returns the frames it sends. It never touches a socket, a
-process or a clock; `hil.sim.engine` composes nodes in one process and
-`hil.stack.shell` runs one node as a process on real buses.
+A node is pure logic (Drake's systems). It declares the frames it takes, each with
+the method that handles it (`handlers`), and its timers (`next_timer`/`on_timer`,
+Drake's periodic events). It is fed one decoded frame at a time with the time it
+arrived, and returns the frames it sends. It never touches a socket, a process or
+a clock: `hil.sim.engine` composes nodes in one process, `hil.stack.shell` runs one
+node as a process on real buses and serves whatever timers it declares, and a
+recorded bus log can be fed to a node just the same.
+
+A frame is an instance of `Codec.frame(name)`: a named tuple of the DBC's signals,
+built by keyword and read by attribute (`f.cycle`), so the 2 ms path builds no dict
+and the DBC stays the one definition of every frame.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
-Frame = tuple[str, dict[str, float]]
+from hil.bus.codec import Codec
+
+Frame = Any  # an instance of Codec.frame(name): a named tuple with class attributes NAME, ID, BUS
+Handler = Callable[[Any, float], list]
+NEVER = float("inf")
+IDLE_S = 0.05  # before and after the run: heartbeats (and the boot check) this often
 
 # Node ids on the bus (CANopen style: heartbeat 0x700 + id). The DBC uses them too.
 NODE_IDS = {
@@ -23,6 +37,7 @@ NODE_IDS = {
 }
 STATES = {"INIT": 0, "READY": 1, "RUN": 2, "STOP": 3, "FAULT": 4, "BOOT": 5}
 STATE_NAMES = {v: k for k, v in STATES.items()}
+PRE_RUN = frozenset({"BOOT", "INIT", "READY"})
 COMMANDS = {"NONE": 0, "INIT": 1, "START": 2, "STOP": 3, "SHUTDOWN": 4}
 
 
@@ -75,64 +90,76 @@ def _u16(x: float | None) -> int:
 
 
 class NodeBase:
-    """Heartbeat, run state and statistics; subclasses add the cycle logic."""
+    """Heartbeat, run state, timers and statistics; subclasses add the cycle logic.
 
-    #: frame names this node wants; the shell and the engine route only these to it.
-    inputs: frozenset[str] = frozenset()
-    #: of those, the ones a realtime shell only polls (a CAN mailbox without interrupt):
-    #: they are read when another input wakes the node, never wake it themselves.
+    Subclasses fill `handlers` (frame name -> method(frame, now) -> frames to send) and may
+    override `cycle_timer`/`on_cycle_timer` (the node's timers while the run is on).
+    """
+
+    #: of the frames handled, the ones a realtime shell only polls (a CAN mailbox without
+    #: interrupt): they are read when another input or a timer wakes the node, never wake it.
     mailbox: frozenset[str] = frozenset()
 
-    def __init__(self, name: str, n_cycles: int) -> None:
+    def __init__(self, name: str, n_cycles: int, codec: Codec) -> None:
         self.name = name
         self.label = dbc_label(name)
         self.node_id = NODE_IDS[name]
+        self.codec = codec
+        self.handlers: dict[str, Handler] = {}
         self.state = "BOOT"
         self.hb_counter = 0
         self.n_cycles = n_cycles
         self.timing = Timing(n_cycles)
         self.done = False  # set once the node has nothing more to do (after SHUTDOWN)
-        # Set by on_frame: a realtime shell holds the frames it returned this long after the
+        self.exit_code = 0  # what the process exits with once done
+        # Set by a handler: a realtime shell holds the frames it returned this long after the
         # frame's arrival (a modeled compute time); lockstep and the engine ignore it.
         self.send_delay_s = 0.0
+        # Before a timer the shell sleeps to this much ahead, then spins (a punctual timer).
+        self.spin_s = 0.0
         self.hb_every = 25
+        self.idle_due = 0.0
+        self._Heartbeat = codec.frame(f"HEARTBEAT_{self.label}")
+        self._Emcy = codec.frame(f"EMCY_{self.label}")
+        self._Stats = codec.frame(f"STATS_{self.label}")
+
+    @property
+    def inputs(self) -> frozenset[str]:
+        """The frames this node takes; the shell's acceptance filters and the engine's routes."""
+        return frozenset(self.handlers)
 
     def heartbeat(self) -> Frame:
         self.hb_counter = (self.hb_counter + 1) & 0xFF
-        return (f"HEARTBEAT_{self.label}", {"state": STATES[self.state], "counter": self.hb_counter})
+        return self._Heartbeat(state=STATES[self.state], counter=self.hb_counter)
 
     def emcy(self, code: int, cycle: int, joint: int = 0, info: int = 0) -> Frame:
-        return (f"EMCY_{self.label}", {"code": code, "cycle": cycle & 0xFFFFFFFF, "joint": joint, "info": info})
+        return self._Emcy(code=code, cycle=cycle & 0xFFFFFFFF, joint=joint, info=info)
 
     def stats_frame(self) -> Frame:
         t = self.timing
         lat, ex = percentiles(t.lateness_us), percentiles(t.exec_us)
-        cycles = int(np.isfinite(t.exec_us).sum())
-        return (
-            f"STATS_{self.label}",
-            {
-                "cycles": cycles,
-                "misses": t.misses,
-                "late_frames": t.late_frames,
-                "lost_frames": t.lost_frames,
-                "bad_frames": t.bad_frames,
-                "lateness_p50_us": _u16(lat["p50"]),
-                "lateness_p99_us": _u16(lat["p99"]),
-                "lateness_p999_us": _u16(lat["p99.9"]),
-                "lateness_max_us": _u16(lat["max"]),
-                "exec_p50_us": _u16(ex["p50"]),
-                "exec_p99_us": _u16(ex["p99"]),
-                "exec_p999_us": _u16(ex["p99.9"]),
-                "exec_max_us": _u16(ex["max"]),
-                "policy_hold": t.policy["hold"],
-                "policy_ijc": t.policy["ijc"],
-                "policy_zero": t.policy["zero"],
-            },
+        return self._Stats(
+            cycles=int(np.isfinite(t.exec_us).sum()),
+            misses=t.misses,
+            late_frames=t.late_frames,
+            lost_frames=t.lost_frames,
+            bad_frames=t.bad_frames,
+            lateness_p50_us=_u16(lat["p50"]),
+            lateness_p99_us=_u16(lat["p99"]),
+            lateness_p999_us=_u16(lat["p99.9"]),
+            lateness_max_us=_u16(lat["max"]),
+            exec_p50_us=_u16(ex["p50"]),
+            exec_p99_us=_u16(ex["p99"]),
+            exec_p999_us=_u16(ex["p99.9"]),
+            exec_max_us=_u16(ex["max"]),
+            policy_hold=t.policy["hold"],
+            policy_ijc=t.policy["ijc"],
+            policy_zero=t.policy["zero"],
         )
 
-    def on_run_control(self, sig: dict[str, float]) -> list[Frame]:
+    def on_run_control(self, f: Frame, now: float) -> list[Frame]:
         """Common reaction to the supervisor's run commands."""
-        cmd = int(sig["command"])
+        cmd = f.command
         if cmd == COMMANDS["START"]:
             self.state = "RUN"
             return []
@@ -147,11 +174,25 @@ class NodeBase:
         """Heartbeats every `hb_every` cycles, staggered by node id so they never pile up in one cycle."""
         return [self.heartbeat()] if (k + self.node_id) % self.hb_every == 0 else []
 
-    def on_frame(self, name: str, sig: dict[str, float], now: float) -> list[Frame]:
-        raise NotImplementedError
+    # -- timers ---------------------------------------------------------------------------
+    def next_timer(self) -> float:
+        """When `on_timer` wants to run next, on the shell's clock (NEVER for no timer)."""
+        return self.idle_due if self.state in PRE_RUN else self.cycle_timer()
 
-    def poll(self, now: float) -> list[Frame]:
-        """Wall-clock timers (realtime mode only): deadlines, periodic releases."""
+    def on_timer(self, now: float) -> list[Frame]:
+        if self.state in PRE_RUN:
+            self.idle_due = now + IDLE_S
+            return self.idle(now)
+        return self.on_cycle_timer(now)
+
+    def idle(self, now: float) -> list[Frame]:
+        """Before the run, every IDLE_S: boot (again) until READY, then heartbeats."""
+        return self.boot()
+
+    def cycle_timer(self) -> float:
+        return NEVER
+
+    def on_cycle_timer(self, now: float) -> list[Frame]:
         return []
 
     def boot(self) -> list[Frame]:
@@ -161,6 +202,10 @@ class NodeBase:
 
     def traces(self) -> dict[str, np.ndarray]:
         """This node's recorded signals, one row per cycle."""
+        return {}
+
+    def report(self) -> dict:
+        """What this node adds to its record beside `stats` (the supervisor: its events)."""
         return {}
 
     def stats(self) -> dict:

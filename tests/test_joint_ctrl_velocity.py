@@ -24,9 +24,10 @@ START = 2  # RUN_CONTROL command, hil.node.COMMANDS["START"]
 Q_D, QD_D, QDD_D = 0.01, 0.2, 0.0
 
 
-def feed(node, name: str, now: float, **signals: float) -> list[tuple[str, dict[str, float]]]:
-    """Hand `node` one decoded frame `name` with its signals, arrived at `now`; the frames it sends back."""
-    return node.on_frame(name, signals, now)
+def feed(node, name: str, now: float, **signals: float) -> list:
+    """Hand `node` one decoded frame `name` with its signals, arrived at `now`; the frames it sends back
+    (named tuples, see `hil.bus.codec.Codec.frame`)."""
+    return node.handlers[name](node.codec.frame(name)(**signals), now)
 
 
 @pytest.fixture
@@ -80,7 +81,7 @@ def test_stale_counts_keep_the_estimate_and_the_next_fresh_one_spans_them(joint_
             last_fresh = (k, c)
         else:
             assert node.qd_est == expected, k  # stale: the last estimate kept, exactly (not zero)
-        state = [sig for name, sig in sent if name == "JOINT_STATE_J1"]
+        state = [f._asdict() for f in sent if f.NAME == "JOINT_STATE_J1"]
         assert len(state) == 1 and state[0]["qd_est"] == node.qd_est, k
         # u_2 = kp (q_d - q) + kv (qd_d - qd_est), on the count held and the estimate kept.
         assert state[0]["u"] == pytest.approx(kp * (Q_D - angle(count)) + kv * (QD_D - expected), rel=REL), k

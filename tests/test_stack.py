@@ -23,6 +23,7 @@ from hil.config import SCHEMES, load_config
 from hil.control.laws import parse_scheme
 from hil.sim import trace
 from hil.sim.reference import simulate
+from hil.stack.launcher import PROC_TITLE
 
 pytestmark = pytest.mark.stack
 
@@ -78,7 +79,7 @@ def assert_equals_reference(out: Path) -> dict[str, np.ndarray]:
 
 
 def shell_processes(out: Path) -> dict[int, list[str]]:
-    """Live node processes (`python -m hil.stack.shell ... --out DIR`) of this run, from /proc."""
+    """Live processes of this run (the launcher titles each child `hil-node ROLE --out DIR`), from /proc."""
     found = {}
     for d in Path("/proc").iterdir():
         if not d.name.isdigit():
@@ -87,8 +88,8 @@ def shell_processes(out: Path) -> dict[int, list[str]]:
             argv = (d / "cmdline").read_bytes().split(b"\0")
         except OSError:
             continue
-        args = [a.decode(errors="replace") for a in argv if a]
-        if "hil.stack.shell" in args and str(out) in args:
+        args = [w for a in argv if a for w in a.decode(errors="replace").split()]
+        if args[:1] == [PROC_TITLE] and str(out) in args:
             found[int(d.name)] = args
     return found
 
@@ -273,8 +274,8 @@ def test_realtime_slow_dynamics_misses_and_applies_policy(stack_runner, tmp_path
     # misses anyway, see test_realtime_run_reports_deadlines): the misses here come from the modeled
     # 1000 +- 100 us of compute against the 1000 us deadline. 12 RK4 substeps keep the plant stable.
     over = {**STEP, "trajectory.step_duration_s": 0.3, "run.period_s": 0.01, "plant.substeps": 12,
-            "timing.dynamics_compute_us": 1000.0, "timing.dynamics_jitter_us": 100.0,
-            "controller.miss_policy": "zero"}
+            "timing.compute_model": "modeled", "timing.dynamics_compute_us": 1000.0,
+            "timing.dynamics_jitter_us": 100.0, "controller.miss_policy": "zero"}
     rc, s = stack_runner(over, out, mode="realtime")
     assert rc == 0, _diag(out)
     n = 31
@@ -329,8 +330,8 @@ def signal_joint_mid_run(stack_runner, tmp_path: Path, name: str, over: dict, jo
                     break
                 time.sleep(0.1)
             procs = shell_processes(out)
-            roles = {args[args.index("hil.stack.shell") + 1]: pid for pid, args in procs.items()}
-            assert set(roles) == NODES
+            roles = {args[1]: pid for pid, args in procs.items()}
+            assert set(roles) == {*NODES, "bus_tap"}
             here = os.readlink("/proc/thread-self/ns/net")
             for pid in procs:  # the nodes run in this test's network namespace...
                 assert os.readlink(f"/proc/{pid}/ns/net") == here
@@ -371,7 +372,8 @@ def test_ctrl_c_takes_the_stack_down_and_keeps_the_record(stack_runner, tmp_path
     assert s["exit"]["reason"] == "interrupted" and s["complete"] is False
     assert not shell_processes(out)  # no orphan
     codes = s["exit"]["node_exit_codes"]
-    assert all(c == 143 for c in codes.values()), codes  # each node was stopped by SIGTERM and wrote its record
+    # Each node was stopped by SIGTERM and wrote its record; the bus tap too, closing its logs.
+    assert codes.pop("bus_tap") == 0 and all(c == 143 for c in codes.values()), codes
     tr = trace.load(out / trace.TRACES_FILE)
     ran = int(np.isfinite(tr["u"]).any(axis=1).sum())
     assert 20 <= ran < tr["q_d"].shape[0]  # what ran before Ctrl-C is kept

@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import math
 import struct
+from collections import namedtuple
 from collections.abc import Mapping
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import can
 import cantools
@@ -68,6 +69,11 @@ class _Frame:
     keys: frozenset[str]
     packer: struct.Struct | None
     dbc: DbcMessage
+    cls: type  # the frame as a named tuple of its signals (see Codec.frame)
+    # The fast path's checks, by position: integer fields, and (index, lo, hi) of every range to check.
+    int_idx: tuple[int, ...]
+    range_idx: tuple[tuple[int, float, float], ...]
+    decode_idx: tuple[tuple[int, float, float], ...]
 
 
 def _struct_for(msg: DbcMessage) -> struct.Struct | None:
@@ -136,6 +142,7 @@ class Codec:
         db = cantools.database.load_file(str(self.path), database_format="dbc")
         self._by_name: dict[str, _Frame] = {}
         self._by_id: dict[int, _Frame] = {}
+        self._by_cls: dict[type, _Frame] = {}
         for msg in db.messages:
             if msg.is_extended_frame:
                 raise FrameError(f"{msg.name}: extended ids are not used by the stack")
@@ -152,9 +159,19 @@ class Codec:
                 tuple(f.name for f in fields),
                 msg.cycle_time,
             )
-            frame = _Frame(info, fields, checks, frozenset(info.signals), _struct_for(msg), msg)
+            cls = namedtuple(msg.name, info.signals)  # type: ignore[misc]
+            # Class attributes in capitals, so that no DBC signal name can shadow them.
+            cls.NAME, cls.ID, cls.BUS = msg.name, msg.frame_id, info.bus
+            pos = {f.name: i for i, f in enumerate(fields)}
+            frame = _Frame(
+                info, fields, checks, frozenset(info.signals), _struct_for(msg), msg, cls,
+                tuple(i for i, f in enumerate(fields) if f.is_int),
+                tuple((i, f.lo, f.hi) for i, f in enumerate(fields)),
+                tuple((pos[f.name], f.lo, f.hi) for f in checks),
+            )
             self._by_name[msg.name] = frame
             self._by_id[msg.frame_id] = frame
+            self._by_cls[cls] = frame
 
     # -- lookups -----------------------------------------------------------------------------------------
 
@@ -235,6 +252,77 @@ class Codec:
                     f"frame id 0x{info.frame_id:03X} ({info.name}): {key} = {v!r} outside [{lo:g}, {hi:g}]"
                 )
         return info.name, values
+
+
+    # -- the fast path: frames as named tuples ------------------------------------------------------------
+    #
+    # On the 2 ms path a frame is an instance of `frame(name)`, a named tuple of the DBC's signals in
+    # start-bit order: nodes build them positionally and read them by name, the shell packs and
+    # unpacks them with one precompiled struct. No dict is built, and the checks are the dict path's.
+
+    def frame(self, name: str) -> Any:
+        """The named-tuple class of a frame, with class attributes NAME, ID and BUS."""
+        return self._frame(name).cls
+
+    def pack(self, f: tuple) -> bytes:
+        """The payload of a frame built from `frame(name)`; FrameError on a value off the DBC."""
+        try:
+            frame = self._by_cls[type(f)]
+        except KeyError:
+            raise FrameError(f"not a frame of this DBC: {f!r}") from None
+        vals: tuple | list = f
+        if frame.int_idx:
+            for i in frame.int_idx:
+                if type(f[i]) is not int:
+                    if vals is f:
+                        vals = list(f)
+                    vals[i] = _as_int(frame.info.name, frame.fields[i].name, f[i])
+        for i, lo, hi in frame.range_idx:
+            v = vals[i]
+            if not lo <= v <= hi:  # NaN fails this too
+                if not frame.fields[i].is_int and type(v) is not float:
+                    v = _as_float(frame.info.name, frame.fields[i].name, v)
+                    if lo <= v <= hi:
+                        continue
+                raise FrameError(f"{frame.info.name}.{frame.fields[i].name} = {v!r} outside [{lo:g}, {hi:g}]")
+        if frame.packer is not None:
+            return frame.packer.pack(*vals)
+        by_name = dict(zip(frame.info.signals, vals, strict=True))
+        return frame.dbc.encode(by_name, scaling=True, padding=False, strict=False)
+
+    def message(self, f: tuple) -> can.Message:
+        """`pack` as a python-can Message with the DBC's id and FD flags."""
+        data = self.pack(f)
+        info = self._by_cls[type(f)].info
+        return can.Message(arbitration_id=info.frame_id, data=data, is_extended_id=False, is_fd=info.is_fd,
+                           bitrate_switch=info.bitrate_switch, check=False)
+
+    def unpack(self, frame_id: int, data: bytes | bytearray) -> Any:
+        """A received payload as the frame's named tuple; FrameError on an unknown id, a wrong length
+        or a value outside its DBC range (a faulty sender)."""
+        frame = self._by_id.get(frame_id)
+        if frame is None:
+            raise FrameError(f"unknown frame id 0x{frame_id:03X}")
+        info = frame.info
+        if len(data) != info.length:
+            raise FrameError(f"frame id 0x{info.frame_id:03X} ({info.name}): {len(data)} bytes, DBC says {info.length}")
+        if frame.packer is not None:
+            vals = frame.packer.unpack(data)
+        else:
+            raw = frame.dbc.decode(bytes(data), decode_choices=False, scaling=True)
+            vals = tuple(raw[k] for k in info.signals)
+        for i, lo, hi in frame.decode_idx:
+            v = vals[i]
+            if not lo <= v <= hi:
+                raise FrameError(
+                    f"frame id 0x{info.frame_id:03X} ({info.name}): {info.signals[i]} = {v!r} outside [{lo:g}, {hi:g}]"
+                )
+        return frame.cls._make(vals)
+
+    def decoder(self, frame_id: int) -> tuple[type, struct.Struct | None, int, tuple[tuple[int, float, float], ...]]:
+        """What a receive loop needs to unpack one id without lookups: (class, struct, length, checks)."""
+        frame = self._by_id[frame_id]
+        return frame.cls, frame.packer, frame.info.length, frame.decode_idx
 
 
 def _as_int(frame: str, key: str, v: float | int) -> int:

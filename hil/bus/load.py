@@ -80,11 +80,14 @@ class BusLoad:
         self._time_cache: dict[tuple[int, bool, bool], float] = {}
 
     def add(self, msg: can.Message) -> None:
-        key = (len(msg.data), msg.is_fd, msg.bitrate_switch)
+        self.add_frame(len(msg.data), msg.is_fd, msg.bitrate_switch)
+
+    def add_frame(self, n_bytes: int, fd: bool, brs: bool) -> None:
+        key = (n_bytes, fd, brs)
         t = self._time_cache.get(key)
         if t is None:
-            rate = self.data_bitrate if msg.is_fd and msg.bitrate_switch else self.bitrate
-            t = self._time_cache[key] = frame_time_s(key[0], msg.is_fd, self.bitrate, rate)
+            rate = self.data_bitrate if fd and brs else self.bitrate
+            t = self._time_cache[key] = frame_time_s(n_bytes, fd, self.bitrate, rate)
         self._busy += t
 
     def reset_cycle(self) -> None:

@@ -3,8 +3,12 @@
 python-can's own ``udp_multicast`` joins the group on the default interface with TTL 1, so frames reach the
 LAN; it sends and receives on one socket bound to the shared port, so a process cannot tell its own echoes
 from a peer's frames; a stray datagram makes ``recv()`` raise; and every process unpacks every frame on the
-bus before ``can_filters`` are applied in Python. This bus fixes all four while keeping the wire format
-(python-can's msgpack ``pack_message``/``unpack_message``).
+bus before ``can_filters`` are applied in Python. This bus fixes all four.
+
+Wire format: one frame per datagram in SocketCAN's own layout, ``struct can_frame`` (16 bytes) for
+classic frames and ``struct canfd_frame`` (72 bytes) for CAN FD, little-endian, told apart by the
+datagram's length as the kernel does (CAN_MTU / CANFD_MTU). That is what a vcan carries, and it costs
+one ``struct`` call a frame where python-can's msgpack format costs several microseconds.
 
 Filtering (``filtering=``):
   * ``"groups"`` (default): acceptance filters as multicast groups, so the kernel does what a CAN
@@ -16,10 +20,9 @@ Filtering (``filtering=``):
     "accept everything" default: pass :data:`ACCEPT_ALL` for a bus logger, :data:`ACCEPT_NONE` for a
     node that only sends). Only standard (11-bit) frames are carried. ``channel`` must lie in
     239.0.0.0/8 (administratively scoped, RFC 2365), since a bus claims 2048 addresses of it.
-    Not interoperable with python-can's ``udp_multicast``, which sends everything to one group.
+    Neither mode interoperates with python-can's ``udp_multicast`` (msgpack datagrams).
   * ``"single"``: one group (``channel`` itself) per bus; every receiver gets every frame and
-    ``can_filters`` are applied in Python after unpacking. Interoperates with python-can's
-    ``udp_multicast`` on the same group and port.
+    ``can_filters`` are applied in Python after unpacking.
 All nodes on one port must use the same mode.
 
 Sockets:
@@ -53,7 +56,6 @@ from typing import Any, Literal
 
 import can
 from can import BusABC, CanProtocol, Message
-from can.interfaces.udp_multicast.utils import is_msgpack_installed, pack_message, unpack_message
 from can.typechecking import AutoDetectedConfig, CanFilters
 
 log = logging.getLogger("hil.bus")
@@ -85,7 +87,15 @@ _IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)
 
 _IGMP_MAX_MEMBERSHIPS = Path("/proc/sys/net/ipv4/igmp_max_memberships")
 _DEFAULT_MAX_MEMBERSHIPS = 20
-_MAX_DATAGRAM = 4096  # a packed 64-byte FD frame is about 200 bytes
+_MAX_DATAGRAM = 128  # a frame is 16 (classic) or 72 (FD) bytes; anything longer is not one
+# SocketCAN's frame layouts (linux/can.h), little-endian: can_id, len, flags (FD) / pad, res0, res1 / len8_dlc.
+_CLASSIC = struct.Struct("<IBBBB8s")
+_FD = struct.Struct("<IBBBB64s")
+CAN_MTU, CANFD_MTU = _CLASSIC.size, _FD.size
+_EFF_FLAG, _RTR_FLAG, _ERR_FLAG = 0x80000000, 0x40000000, 0x20000000
+_EFF_MASK = 0x1FFFFFFF
+_CANFD_BRS, _CANFD_ESI, _CANFD_FDF = 0x01, 0x02, 0x04
+_FD_LENGTHS = frozenset((*range(9), 12, 16, 20, 24, 32, 48, 64))
 _TIMESPEC = struct.Struct("@ll")
 _ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size)
 _NO_STAMP = (1 << 62, 0)  # sorts after every real timestamp
@@ -231,7 +241,6 @@ class LoopbackMulticastBus(BusABC):
         can_filters: CanFilters | None = None,
         **kwargs: Any,
     ) -> None:
-        is_msgpack_installed()
         port, hop_limit = int(port), int(hop_limit)
         _check_addresses(channel, interface_address, hop_limit, port, filtering)
         if filtering == "groups":
@@ -412,7 +421,7 @@ class LoopbackMulticastBus(BusABC):
                 f"groups filtering carries standard 11-bit ids only, got 0x{msg.arbitration_id:X} "
                 f"(is_extended_id={msg.is_extended_id})"
             )
-        data = pack_message(msg)
+        data = pack_frame(msg)
         tx = self._tx
         assert tx is not None
         if timeout != self._last_send_timeout:
@@ -467,8 +476,23 @@ class LoopbackMulticastBus(BusABC):
 
     def _recv_internal(self, timeout: float | None) -> tuple[Message | None, bool]:
         # Loop here rather than returning None per skipped datagram: with timeout=0 BusABC.recv would
-        # otherwise give up on a real frame queued behind an echo. Not "already filtered": after
-        # set_filters a socket may still hold frames of ids just dropped, so BusABC checks the filters too.
+        # otherwise give up on a real frame queued behind an echo. In groups mode a frame of a group this
+        # bus is a member of is already filtered (the kernel did it); after set_filters a socket may still
+        # hold frames of ids just dropped, and those go through BusABC's check.
+        socks = self._socks
+        if timeout == 0.0 and len(socks) == 1:
+            # The receive loop's common call: one socket, nothing to wait for.
+            sock = socks[0]
+            while True:
+                try:
+                    data, ancillary, flags, addr = sock.recvmsg(_MAX_DATAGRAM, _ANCILLARY)
+                except BlockingIOError:
+                    return None, False
+                except OSError as exc:
+                    raise can.CanOperationError(f"receive on {self.group}:{self.port} failed: {exc}") from exc
+                msg = self._accept(data, ancillary, flags, addr)
+                if msg is not None:
+                    return msg, msg.arbitration_id in self._member_of
         deadline = None if timeout is None else time.monotonic() + timeout
         while True:
             sock = self._ready()
@@ -482,7 +506,7 @@ class LoopbackMulticastBus(BusABC):
                 else:
                     msg = self._accept(data, ancillary, flags, addr)
                     if msg is not None:
-                        return msg, False
+                        return msg, msg.arbitration_id in self._member_of
                     continue
             wait = None if deadline is None else deadline - time.monotonic()
             if wait is not None and wait <= 0:
@@ -499,12 +523,16 @@ class LoopbackMulticastBus(BusABC):
             return None
         if flags & socket.MSG_TRUNC:
             return self._bad(addr, "truncated datagram")
-        sec, nsec = _stamp(ancillary)
-        timestamp = time.time() if (sec, nsec) == _NO_STAMP else sec + nsec * 1e-9
+        if ancillary and ancillary[0][1] == _SO_TIMESTAMPNS:
+            sec, nsec = _TIMESPEC.unpack(ancillary[0][2])
+            timestamp = sec + nsec * 1e-9
+        else:
+            sec, nsec = _stamp(ancillary)
+            timestamp = time.time() if (sec, nsec) == _NO_STAMP else sec + nsec * 1e-9
         try:
-            msg = unpack_message(data, replace={"timestamp": timestamp, "channel": self.bus_name}, check=True)
-        except Exception as exc:  # msgpack and Message raise many types; any of them means "not a frame"
-            return self._bad(addr, f"not a frame ({type(exc).__name__}: {exc})")
+            msg = unpack_frame(data, timestamp, self.bus_name)
+        except ValueError as exc:
+            return self._bad(addr, f"not a frame ({exc})")
         if msg.is_fd and self._can_protocol is not CanProtocol.CAN_FD:
             return self._bad(addr, "CAN FD frame on a classic bus")
         if own:
@@ -548,3 +576,59 @@ class LoopbackMulticastBus(BusABC):
     @staticmethod
     def _detect_available_configs() -> list[AutoDetectedConfig]:
         return [{"interface": "udp_loopback", "channel": DEFAULT_GROUP}]
+
+
+def pack_frame(msg: Message) -> bytes:
+    """A Message in SocketCAN's layout: 16 bytes (can_frame) or 72 (canfd_frame)."""
+    can_id = msg.arbitration_id
+    if msg.is_extended_id:
+        can_id |= _EFF_FLAG
+    if msg.is_remote_frame:
+        can_id |= _RTR_FLAG
+    if msg.is_error_frame:
+        can_id |= _ERR_FLAG
+    data = bytes(msg.data)
+    if msg.is_fd:
+        flags = _CANFD_FDF | (_CANFD_BRS if msg.bitrate_switch else 0)
+        if msg.error_state_indicator:
+            flags |= _CANFD_ESI
+        return _FD.pack(can_id, len(data), flags, 0, 0, data)
+    return _CLASSIC.pack(can_id, msg.dlc if msg.is_remote_frame else len(data), 0, 0, 0, data)
+
+
+def unpack_frame(raw: bytes, timestamp: float, channel: str | None = None) -> Message:
+    """The inverse of `pack_frame`; ValueError if the datagram is not a frame."""
+    n = len(raw)
+    if n == CANFD_MTU:
+        can_id, length, flags, _, _, data = _FD.unpack(raw)
+        if length not in _FD_LENGTHS:
+            raise ValueError(f"CAN FD length {length}")
+        is_fd = True
+    elif n == CAN_MTU:
+        can_id, length, flags, _, _, data = _CLASSIC.unpack(raw)
+        if length > 8:
+            raise ValueError(f"classic CAN length {length}")
+        is_fd, flags = False, 0
+    else:
+        raise ValueError(f"{n} bytes, neither {CAN_MTU} nor {CANFD_MTU}")
+    if not can_id & 0xE0000000 and not flags & _CANFD_ESI:
+        # A plain data frame (every frame the stack sends): fewer arguments, less time.
+        return Message(timestamp=timestamp, arbitration_id=can_id, is_extended_id=False, dlc=length,
+                       data=data[:length], is_fd=is_fd, bitrate_switch=bool(flags & _CANFD_BRS), channel=channel,
+                       check=False)
+    extended = bool(can_id & _EFF_FLAG)
+    remote = bool(can_id & _RTR_FLAG)
+    return Message(
+        timestamp=timestamp,
+        arbitration_id=can_id & (_EFF_MASK if extended else 0x7FF),
+        is_extended_id=extended,
+        is_remote_frame=remote,
+        is_error_frame=bool(can_id & _ERR_FLAG),
+        dlc=length,
+        data=b"" if remote else data[:length],
+        is_fd=is_fd,
+        bitrate_switch=bool(flags & _CANFD_BRS),
+        error_state_indicator=bool(flags & _CANFD_ESI),
+        channel=channel,
+        check=False,
+    )

@@ -17,6 +17,7 @@ import numpy as np
 from hil.arm.drive import dac_code, encoder_angle
 from hil.arm.kernels import rnea_k
 from hil.arm.model import ArmModel
+from hil.bus.codec import Codec
 from hil.bus.timeline import Timeline
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
@@ -24,13 +25,14 @@ from hil.node import Frame, NodeBase, unwrap16
 
 
 class Dynamics(NodeBase):
-    def __init__(self, cfg: RunConfig, arm: ArmModel, n_cycles: int, timeline: Timeline) -> None:
-        super().__init__("dynamics", n_cycles)
+    def __init__(self, cfg: RunConfig, arm: ArmModel, n_cycles: int, timeline: Timeline, codec: Codec) -> None:
+        super().__init__("dynamics", n_cycles, codec)
         self.arm = arm
         self.n = n = arm.n
         self.scheme = parse_scheme(cfg.run.scheme)
         self.realtime = cfg.run.mode == "realtime"
-        self.measured = cfg.timing.compute_model == "measured"
+        model = cfg.timing.compute_model
+        self.measured = model == "measured" or (model == "auto" and self.realtime)
         self.quantize = cfg.sim.wire == "dbc"
         self.timeline = timeline
         self.rng = np.random.default_rng([cfg.run.seed, 2])
@@ -39,14 +41,27 @@ class Dynamics(NodeBase):
         self.jitter_us = cfg.timing.dynamics_jitter_us
         self.names = [f"JOINT_STATE_J{j}" for j in range(1, n + 1)]
         self.index = {nm: j for j, nm in enumerate(self.names)}
-        self.inputs = frozenset({"SYNC", "RUN_CONTROL", *self.names})
+        self.handlers = {"SYNC": self.on_sync, "RUN_CONTROL": self.on_run_control,
+                         **dict.fromkeys(self.names, self.on_state)}
+        # SYNC only times the cycle (its arrival is the kernel's timestamp, wherever it waits):
+        # in realtime it waits in a mailbox, so the joint states alone wake the coprocessor.
+        self.mailbox = frozenset({"SYNC"})
+        self._Torque = codec.frame("TORQUE_CMD")
+        # Built positionally from the codes, so the layout is checked once here.
+        want = ("cycle", "t_done_us", *(f"tau_code_{j}" for j in range(1, n + 1)))
+        if self._Torque._fields != want:
+            raise ValueError(f"TORQUE_CMD in the DBC has signals {self._Torque._fields}, expected {want}")
+        self.cpr_list = [int(c) for c in arm.encoder_counts]
+        self.fs_list = [float(x) for x in arm.dac_full_scale]
+        self.bits_list = [int(b) for b in arm.dac_bits]
         self.ws = arm.workspace()
         self.q = np.zeros(n)
         self.qd = np.zeros(n)
         self.u = np.zeros(n)
         self.zero = np.zeros(n)
         self.tau = np.zeros(n)
-        self.have = np.zeros(n, dtype=bool)
+        self.have = [False] * n  # which joint states of `cycle` are in
+        self.n_have = 0
         self.cycle = -1
         self.sync_cycle = -1
         self.sync_time = 0.0
@@ -61,45 +76,45 @@ class Dynamics(NodeBase):
             "t_done_us": np.full(n_cycles, np.nan),
         }
 
-    def on_frame(self, name: str, sig: dict[str, float], now: float) -> list[Frame]:
-        j = self.index.get(name)
-        if j is not None:
-            if not self.scheme.uses_dynamics or self.state != "RUN":
-                return []
-            k = unwrap16(int(sig["cycle"]), max(self.sync_cycle, 0))
-            if k != self.cycle:
-                if self.have.any() and k > self.cycle:
-                    self.timing.lost_frames += int(self.n - self.have.sum())  # an incomplete cycle
-                if k < self.cycle:
-                    self.timing.late_frames += 1
-                    return []
-                self.cycle = k
-                self.have[:] = False
-            self.q[j] = encoder_angle(float(sig["enc_count"]), int(self.cpr[j]))
-            self.qd[j] = sig["qd_est"]
-            self.u[j] = sig["u"]
-            self.have[j] = True
-            if self.have.all():
-                self.have[:] = False
-                return self._compute(k, now)
+    def on_state(self, f: Frame, now: float) -> list[Frame]:
+        if not self.scheme.uses_dynamics or self.state != "RUN":
             return []
-        if name == "SYNC":
-            self.sync_cycle, self.sync_time = int(sig["cycle"]), now
-            return self.periodic_heartbeat(self.sync_cycle)
-        if name == "RUN_CONTROL":
-            return self.on_run_control(sig)
+        j = self.index[f.NAME]
+        k = unwrap16(f.cycle, max(self.sync_cycle, 0))
+        if k != self.cycle:
+            if self.n_have and k > self.cycle:
+                self.timing.lost_frames += self.n - self.n_have  # an incomplete cycle
+            if k < self.cycle:
+                self.timing.late_frames += 1
+                return []
+            self.cycle = k
+            self._clear()
+        self.q[j] = encoder_angle(float(f.enc_count), self.cpr_list[j])
+        self.qd[j] = f.qd_est
+        self.u[j] = f.u
+        if not self.have[j]:
+            self.have[j] = True
+            self.n_have += 1
+        if self.n_have == self.n:
+            self._clear()
+            return self._compute(k, now)
         return []
+
+    def _clear(self) -> None:
+        self.have = [False] * self.n
+        self.n_have = 0
+
+    def on_sync(self, f: Frame, now: float) -> list[Frame]:
+        self.sync_cycle, self.sync_time = f.cycle, now
+        return self.periodic_heartbeat(self.sync_cycle)
 
     def _compute(self, k: int, now: float) -> list[Frame]:
         t0 = time.perf_counter()
         P, W = self.arm.P, self.ws.W
         qd = self.qd if self.scheme.law == "CT" else self.zero  # RCT: RNEA at qd = 0 drops h
         rnea_k(P, self.q, qd, self.u, 1.0, W, self.tau)
-        arm = self.arm
-        codes = {
-            f"tau_code_{j + 1}": dac_code(self.tau[j], arm.dac_full_scale[j], int(arm.dac_bits[j]), self.quantize)
-            for j in range(self.n)
-        }
+        fs, bits, q = self.fs_list, self.bits_list, self.quantize
+        codes = [dac_code(tau, fs[j], bits[j], q) for j, tau in enumerate(self.tau.tolist())]
         exec_us = (time.perf_counter() - t0) * 1e6
         if self.realtime:
             c = exec_us
@@ -118,7 +133,7 @@ class Dynamics(NodeBase):
                 c = max(0.0, c + self.rng.normal(0.0, self.jitter_us))
             t_done = self.timeline.torque_done_us(c)
         self.timing.record(k, (now - self.sync_time) * 1e6 if self.realtime else 0.0, exec_us)
-        out: list[Frame] = [("TORQUE_CMD", {"cycle": k & 0xFFFF, "t_done_us": int(min(round(t_done), 65535)), **codes})]
+        out: list[Frame] = [self._Torque._make((k & 0xFFFF, int(min(round(t_done), 65535)), *codes))]
         if 0 <= k < self.n_cycles:
             self._record(k, t_done)
         return out

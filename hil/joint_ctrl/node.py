@@ -16,16 +16,17 @@ import numpy as np
 
 from hil.arm.drive import count_difference, dac_code, encoder_angle
 from hil.arm.model import ArmModel
+from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import commanded_acceleration, parse_scheme
-from hil.node import Frame, NodeBase, unwrap16
+from hil.node import NEVER, Frame, NodeBase, unwrap16
 
 EMCY_NONE, EMCY_DEADLINE_MISS = 0, 1
 
 
 class JointCtrl(NodeBase):
-    def __init__(self, cfg: RunConfig, arm: ArmModel, joint: int, n_cycles: int) -> None:
-        super().__init__(f"joint_{joint}", n_cycles)
+    def __init__(self, cfg: RunConfig, arm: ArmModel, joint: int, n_cycles: int, codec: Codec) -> None:
+        super().__init__(f"joint_{joint}", n_cycles, codec)
         j = self.j = joint - 1
         self.scheme = parse_scheme(cfg.run.scheme)
         self.realtime = cfg.run.mode == "realtime"
@@ -43,14 +44,21 @@ class JointCtrl(NodeBase):
         fc = cfg.controller.velocity_filter_hz
         self.alpha = math.exp(-2 * math.pi * fc * self.T) if fc > 0 else 0.0
         sfx = f"_J{joint}"
-        self.n_setpoint, self.n_encoder, self.n_state = "SETPOINT" + sfx, "ENCODER" + sfx, "JOINT_STATE" + sfx
-        self.n_dac = "DAC" + sfx
-        self.inputs = frozenset({"SYNC", "RUN_CONTROL", "TORQUE_CMD", self.n_setpoint, self.n_encoder})
+        self.handlers = {
+            "SYNC": self.on_sync,
+            "RUN_CONTROL": self.on_run_control,
+            "TORQUE_CMD": self.on_torque,
+            "SETPOINT" + sfx: self.on_setpoint,
+            "ENCODER" + sfx: self.on_encoder,
+        }
         # Setpoint and encoder are needed only at SYNC: in realtime they wait in mailboxes.
-        self.mailbox = frozenset({self.n_setpoint, self.n_encoder})
-        # Setpoints arrive a cycle ahead: keep a small ring indexed by cycle.
-        self.sp = np.zeros((4, 3))
-        self.sp_cycle = np.full(4, -1, dtype=np.int64)
+        self.mailbox = frozenset({"SETPOINT" + sfx, "ENCODER" + sfx})
+        self._State, self._Dac = codec.frame("JOINT_STATE" + sfx), codec.frame("DAC" + sfx)
+        self.code_field = f"tau_code_{joint}"
+        # Setpoints arrive a cycle ahead: keep a small ring indexed by cycle (Python floats: no
+        # numpy scalars on the 2 ms path).
+        self.sp = [(0.0, 0.0, 0.0)] * 4
+        self.sp_cycle = [-1] * 4
         self.enc = 0.0
         self.enc_cycle = -1
         self.prev_enc: float | None = None
@@ -75,46 +83,48 @@ class JointCtrl(NodeBase):
         }
 
     # -- frames -------------------------------------------------------------
-    def on_frame(self, name: str, sig: dict[str, float], now: float) -> list[Frame]:
-        if name == self.n_encoder:
-            self.enc = float(sig["count"])
-            self.enc_cycle = unwrap16(int(sig["cycle"]), max(self.sync_cycle, 0))
-            return self._try_compute(now)
-        if name == self.n_setpoint:
-            k = unwrap16(int(sig["cycle"]), max(self.sync_cycle, 0))
-            r = k & 3
-            self.sp[r, 0], self.sp[r, 1], self.sp[r, 2] = sig["q_d"], sig["qd_d"], sig["qdd_d"]
-            self.sp_cycle[r] = k
-            return self._try_compute(now)
-        if name == "SYNC":
-            k = int(sig["cycle"])
-            if self.waiting:
-                if not self.realtime:
-                    # Lockstep: frames of different senders may be delivered out of order
-                    # (SYNC(k+1) overtaking TORQUE(k)); take this SYNC once the torque is in.
-                    self.deferred_sync = (k, now)
-                    return []
-                out = self._apply_miss(self.cycle)  # realtime: the deadline passed long ago
-            else:
-                out = []
-            return out + self._on_sync(k, now)
-        if name == "TORQUE_CMD":
-            out = self._on_torque(sig, now)
-            if self.deferred_sync is not None and not self.waiting:
-                k, t = self.deferred_sync
-                self.deferred_sync = None
-                out += self._on_sync(k, t)
-            return out
-        if name == "RUN_CONTROL":
-            return self.on_run_control(sig)
-        return []
+    def on_encoder(self, f: Frame, now: float) -> list[Frame]:
+        self.enc = float(f.count)
+        self.enc_cycle = unwrap16(f.cycle, max(self.sync_cycle, 0))
+        return self._try_compute(now)
+
+    def on_setpoint(self, f: Frame, now: float) -> list[Frame]:
+        k = unwrap16(f.cycle, max(self.sync_cycle, 0))
+        self.sp[k & 3] = (f.q_d, f.qd_d, f.qdd_d)
+        self.sp_cycle[k & 3] = k
+        return self._try_compute(now)
+
+    def on_sync(self, f: Frame, now: float) -> list[Frame]:
+        k = f.cycle
+        if self.waiting:
+            if not self.realtime:
+                # Lockstep: frames of different senders may be delivered out of order
+                # (SYNC(k+1) overtaking TORQUE(k)); take this SYNC once the torque is in.
+                self.deferred_sync = (k, now)
+                return []
+            out = self._apply_miss(self.cycle)  # realtime: the deadline passed long ago
+        else:
+            out = []
+        return out + self._on_sync(k, now)
+
+    def on_torque(self, f: Frame, now: float) -> list[Frame]:
+        out = self._on_torque(f, now)
+        if self.deferred_sync is not None and not self.waiting:
+            k, t = self.deferred_sync
+            self.deferred_sync = None
+            out += self._on_sync(k, t)
+        return out
 
     def _on_sync(self, k: int, now: float) -> list[Frame]:
         self.sync_cycle, self.sync_time = k, now
         return self._try_compute(now) + self.periodic_heartbeat(k)
 
-    def poll(self, now: float) -> list[Frame]:
-        if self.waiting and self.realtime and now - self.sync_time > self.deadline_s:
+    def cycle_timer(self) -> float:
+        """Realtime: the torque's deadline, while it is awaited."""
+        return self.sync_time + self.deadline_s if self.waiting and self.realtime else NEVER
+
+    def on_cycle_timer(self, now: float) -> list[Frame]:
+        if self.waiting and self.realtime and now - self.sync_time >= self.deadline_s:
             return self._apply_miss(self.cycle)
         return []
 
@@ -142,7 +152,7 @@ class JointCtrl(NodeBase):
             q_d, qd_d, qdd_d = self.sp[r]
         else:
             # Realtime, setpoint late: the newest one there is (the ring holds four cycles).
-            q_d, qd_d, qdd_d = self.sp[int(np.argmax(self.sp_cycle))]
+            q_d, qd_d, qdd_d = self.sp[self.sp_cycle.index(max(self.sp_cycle))]
         q = encoder_angle(self.enc, self.cpr)
         if fresh:
             if self.prev_enc is None:
@@ -159,9 +169,7 @@ class JointCtrl(NodeBase):
         if k < self.n_cycles:
             tr = self.tr
             tr["enc"][k], tr["q"][k], tr["qd_est"][k], tr["u"][k] = self.enc, q, self.qd_est, self.u
-        out: list[Frame] = [
-            (self.n_state, {"cycle": k & 0xFFFF, "enc_count": self.enc, "qd_est": self.qd_est, "u": self.u})
-        ]
+        out: list[Frame] = [self._State(cycle=k & 0xFFFF, enc_count=self.enc, qd_est=self.qd_est, u=self.u)]
         if self.scheme.uses_dynamics:
             self.waiting = True
         else:
@@ -176,22 +184,22 @@ class JointCtrl(NodeBase):
         self.last_code = code
         if 0 <= k < self.n_cycles:
             self.tr["code"][k] = code
-        return (self.n_dac, {"cycle": k & 0xFFFF, "code": code})
+        return self._Dac(cycle=k & 0xFFFF, code=code)
 
-    def _on_torque(self, sig: dict[str, float], now: float) -> list[Frame]:
-        k = unwrap16(int(sig["cycle"]), max(self.cycle, 0))
+    def _on_torque(self, f: Frame, now: float) -> list[Frame]:
+        k = unwrap16(f.cycle, max(self.cycle, 0))
         if not self.waiting or k != self.cycle:
             self.timing.late_frames += 1  # after its deadline was handled, or for another cycle
             return []
         # Lockstep judges on the virtual timeline the dynamics node computed;
         # realtime on this controller's own clock.
         late = (now - self.sync_time > self.deadline_s) if self.realtime else (
-            sig["t_done_us"] > self.deadline_s * 1e6
+            f.t_done_us > self.deadline_s * 1e6
         )
         if late:
             return self._apply_miss(k)
         self.waiting = False
-        out = [self._write_dac(k, float(sig[f"tau_code_{self.j + 1}"]))]
+        out = [self._write_dac(k, float(getattr(f, self.code_field)))]
         if self.streak:
             # CANopen style: the error is announced when it starts and reset when it ends
             # (code 0, `info` the streak's length), not once per cycle, which would load the

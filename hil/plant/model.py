@@ -54,10 +54,11 @@ class Plant:
         self.S = np.zeros((6, 5 * n))
         self.tau_cmd = np.zeros(n)
         self.rng = np.random.default_rng(seed)
-        self._fs = nominal.dac_full_scale
-        self._bits = nominal.dac_bits
-        self._lim = nominal.torque_limit
-        self._cpr = nominal.encoder_counts
+        # Python numbers: the per-frame conversions must not make numpy scalars.
+        self._fs = [float(x) for x in nominal.dac_full_scale]
+        self._bits = [int(x) for x in nominal.dac_bits]
+        self._lim = [float(x) for x in nominal.torque_limit]
+        self._cpr = [int(x) for x in nominal.encoder_counts]
         # Load the compiled integrator now (on a copy of the state), not in the first cycle.
         x0 = self.x.copy()
         self.step()
@@ -80,8 +81,9 @@ class Plant:
 
     def set_dac(self, j: int, code: float) -> None:
         """The amplifier's torque for a DAC code, clipped at its current limit."""
-        tau = dac_torque(code, self._fs[j], int(self._bits[j]))
-        self.tau_cmd[j] = min(max(tau, -self._lim[j]), self._lim[j])
+        tau = dac_torque(code, self._fs[j], self._bits[j])
+        lim = self._lim[j]
+        self.tau_cmd[j] = min(max(tau, -lim), lim)
 
     def step(self) -> None:
         physics.step_k(
@@ -90,7 +92,7 @@ class Plant:
         )
 
     def encoder(self, j: int) -> float:
-        q = self.x[j]
+        q = float(self.x[j])
         if self.cfg.encoder_noise_counts > 0:
             q += self.rng.normal(0.0, self.cfg.encoder_noise_counts) * 2 * np.pi / self._cpr[j]
-        return encoder_count(q, int(self._cpr[j]), self.cfg.encoder_quantization)
+        return encoder_count(q, self._cpr[j], self.cfg.encoder_quantization)

@@ -11,20 +11,23 @@ import time
 import numpy as np
 
 from hil.arm.model import ArmModel
+from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.node import Frame, NodeBase, unwrap16
 from hil.plant.model import Plant
 
 
 class PlantNode(NodeBase):
-    def __init__(self, cfg: RunConfig, arm: ArmModel, n_cycles: int) -> None:
-        super().__init__("plant", n_cycles)
+    def __init__(self, cfg: RunConfig, arm: ArmModel, n_cycles: int, codec: Codec) -> None:
+        super().__init__("plant", n_cycles, codec)
         self.plant = Plant(arm, cfg.plant, cfg.run.period_s, seed=cfg.run.seed)
         n = self.n = arm.n
         self.names = [f"DAC_J{j}" for j in range(1, n + 1)]
         self.index = {nm: j for j, nm in enumerate(self.names)}
-        self.inputs = frozenset({"RUN_CONTROL", *self.names})
-        self.have = np.zeros(n, dtype=bool)
+        self.handlers = {"RUN_CONTROL": self.on_run_control, **dict.fromkeys(self.names, self.on_dac)}
+        self._Encoder = [codec.frame(f"ENCODER_J{j}") for j in range(1, n + 1)]
+        self.have = [False] * n  # which DAC codes of `cycle` are in
+        self.n_have = 0
         self.cycle = 0  # the cycle whose DAC codes are being collected
         self.hb_every = cfg.timing.heartbeat_cycles
         self.tr = {
@@ -46,7 +49,7 @@ class PlantNode(NodeBase):
             c = self.plant.encoder(j)
             if k <= self.n_cycles:
                 self.tr["enc_true"][k, j] = c
-            out.append((f"ENCODER_J{j + 1}", {"cycle": k & 0xFFFF, "count": c}))
+            out.append(self._Encoder[j](cycle=k & 0xFFFF, count=c))
         return out
 
     def boot(self) -> list[Frame]:
@@ -54,25 +57,23 @@ class PlantNode(NodeBase):
         self.state = "READY"
         return [self.heartbeat(), *self._encoders(0)]
 
-    def on_frame(self, name: str, sig: dict[str, float], now: float) -> list[Frame]:
-        j = self.index.get(name)
-        if j is not None:
-            k = unwrap16(int(sig["cycle"]), self.cycle)
-            out: list[Frame] = []
-            if k > self.cycle:  # a newer cycle started before this one was complete
-                self.timing.lost_frames += int(self.n - self.have.sum())
-                out += self._step(now)
-            if k < self.cycle:
-                self.timing.late_frames += 1
-                return out
-            self.plant.set_dac(j, float(sig["code"]))
-            self.have[j] = True
-            if self.have.all():
-                out += self._step(now)
+    def on_dac(self, f: Frame, now: float) -> list[Frame]:
+        j = self.index[f.NAME]
+        k = unwrap16(f.cycle, self.cycle)
+        out: list[Frame] = []
+        if k > self.cycle:  # a newer cycle started before this one was complete
+            self.timing.lost_frames += self.n - self.n_have
+            out += self._step(now)
+        if k < self.cycle:
+            self.timing.late_frames += 1
             return out
-        if name == "RUN_CONTROL":
-            return self.on_run_control(sig)
-        return []
+        self.plant.set_dac(j, float(f.code))
+        if not self.have[j]:
+            self.have[j] = True
+            self.n_have += 1
+        if self.n_have == self.n:
+            out += self._step(now)
+        return out
 
     def _step(self, now: float) -> list[Frame]:
         t0 = time.perf_counter()
@@ -80,7 +81,8 @@ class PlantNode(NodeBase):
         if k < self.n_cycles:
             self.tr["tau_cmd"][k] = self.plant.tau_cmd
         self.plant.step()
-        self.have[:] = False
+        self.have = [False] * self.n
+        self.n_have = 0
         self.cycle = k + 1
         self._record_state(k + 1)
         out = self._encoders(k + 1)

@@ -47,14 +47,14 @@ def load_run(cfg: RunConfig) -> tuple[RunConfig, ArmModel, Trajectory]:
 
 def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec: Codec | None = None) -> NodeBase:
     n_cycles = traj.n_steps
+    codec = codec or default_codec()
     if role == "supervisor":
-        return Supervisor(cfg, traj, node_names(arm.n))
+        return Supervisor(cfg, traj, node_names(arm.n), codec)
     if role == "dynamics":
-        codec = codec or default_codec()
         tl = Timeline.from_config(codec, cfg.bus.ctrl, arm.n, cfg.timing.joint_compute_us)
-        return Dynamics(cfg, arm, n_cycles, tl)
+        return Dynamics(cfg, arm, n_cycles, tl, codec)
     if role == "plant":
-        return PlantNode(cfg, arm, n_cycles)
+        return PlantNode(cfg, arm, n_cycles, codec)
     if role.startswith("joint_") and role[6:].isdigit() and 1 <= int(role[6:]) <= arm.n:
-        return JointCtrl(cfg, arm, int(role[6:]), n_cycles)
+        return JointCtrl(cfg, arm, int(role[6:]), n_cycles, codec)
     raise ConfigError("ROLE", f"unknown node role {role!r}; known: {', '.join(node_names(arm.n))}")

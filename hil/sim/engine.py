@@ -12,7 +12,7 @@ from collections import deque
 from hil.bus.codec import Codec, FrameError
 from hil.bus.load import BusLoad
 from hil.bus.settings import BusSettings
-from hil.node import Frame, NodeBase
+from hil.node import Frame, Handler, NodeBase
 from hil.supervisor.node import Supervisor
 
 
@@ -23,10 +23,10 @@ class LocalEngine:
         self.nodes = [supervisor, *nodes]
         self.codec = codec
         self.period = period_s
-        self.route: dict[str, list[NodeBase]] = {}
+        self.route: dict[str, list[tuple[NodeBase, Handler]]] = {}
         for node in self.nodes:
-            for name in node.inputs:
-                self.route.setdefault(name, []).append(node)
+            for name, handler in node.handlers.items():
+                self.route.setdefault(name, []).append((node, handler))
         self.load = {b: BusLoad(s.bitrate, s.data_bitrate, period_s) for b, s in buses.items()} if codec else {}
         self.frames = 0
         self.unsendable = 0
@@ -66,21 +66,22 @@ class LocalEngine:
     def _drain(self, q: deque, one: bool = False) -> None:
         codec = self.codec
         while q:
-            sender, (name, sig) = q.popleft()
+            sender, f = q.popleft()
             self.frames += 1
+            name = f.NAME
             if codec is not None:
                 try:
-                    msg = codec.encode(name, sig)
+                    data = codec.pack(f)
                 except FrameError:
                     # As the stack's shell does: a value outside its DBC range is not sent.
                     self.unsendable += 1
                     continue
-                bus = codec.bus_of(name)
-                self.load[bus].add(msg)
-                name, sig = codec.decode(msg)
+                info = codec.info(name)
+                self.load[info.bus].add_frame(len(data), info.is_fd, info.bitrate_switch)
+                f = codec.unpack(f.ID, data)
             now = max(self.sup.cycle, 0) * self.period
-            for node in self.route.get(name, ()):
+            for node, handler in self.route.get(name, ()):
                 if node is not sender:
-                    self._send(q, node, node.on_frame(name, sig, now))
+                    self._send(q, node, handler(f, now))
             if one:
                 return

@@ -1,8 +1,19 @@
 """The process table of the stack (openpilot's process list): one row per OS process.
 
-The launcher reads only this table: what runs, in which order it starts, and at
-which SCHED_FIFO priority when realtime scheduling is on. Distinct priorities,
-because processes at one FIFO priority stall each other (measured-here.md).
+The launcher reads only this table: what runs, in which order it starts, and how it
+is scheduled. In realtime every node runs SCHED_FIFO at its priority (where the OS
+permits it, see `hil.stack.sched`), with distinct priorities, because processes at
+one FIFO priority stall each other, and each receiver below its senders: the
+supervisor above the joint controllers above the coprocessor above the plant. The
+coprocessor then runs only once no joint controller is runnable, so it reads all six
+joint states in one wake-up, and the plant reads all six DAC codes in one
+(measured-here.md: 2 context switches a cycle instead of 5). The bus tap, like a CAN
+analyser on the bus, is a separate process at the lowest priority, off the 2 ms path.
+
+The launcher forks every row from one process that has imported hil and loaded the
+compiled kernels (a fork server), so nine interpreters do not import numpy, numba,
+pydantic and cantools nine times over. `hil node ROLE` starts a row on its own
+(`command`), for a stack spread over hosts.
 """
 
 from __future__ import annotations
@@ -10,22 +21,37 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
+
+from hil.errors import ConfigError
 
 
 @dataclass(frozen=True)
 class Process:
     name: str  # also the node role
     emulates: str
-    priority: int  # SCHED_FIFO priority; higher preempts
+    priority: int  # SCHED_FIFO priority in realtime (higher preempts); 0: never FIFO
+    nice: int = 0  # under SCHED_OTHER
+    kind: Literal["node", "tap"] = "node"
 
     def command(self, config: Path, out: Path) -> list[str]:
         return [sys.executable, "-m", "hil.stack.shell", self.name, "--config", str(config), "--out", str(out)]
 
 
 PROCESSES: tuple[Process, ...] = (
+    # First, so that it logs the stack's first frame.
+    Process("bus_tap", "CAN analyser: candump logs and per-cycle bus load", 0, nice=19, kind="tap"),
     Process("plant", "the arm's physics behind the DAC/encoder wiring", 40),
     *(Process(f"joint_{j}", f"TMS-320 joint controller {j}", 60 - j) for j in range(1, 7)),
-    Process("dynamics", "Marinc Newton-Euler coprocessor", 70),
+    Process("dynamics", "Marinc Newton-Euler coprocessor", 50),
     # Last: it starts the run once every other node's heartbeat says READY.
     Process("supervisor", "M68000 supervisor", 80),
 )
+NODES: tuple[Process, ...] = tuple(p for p in PROCESSES if p.kind == "node")
+
+
+def by_name(name: str) -> Process:
+    for p in PROCESSES:
+        if p.name == name:
+            return p
+    raise ConfigError("ROLE", f"unknown node role {name!r}; known: {', '.join(p.name for p in NODES)}")

@@ -1,11 +1,12 @@
 """The M68000 supervisor: trajectory, SYNC and setpoints, run state, heartbeats.
 
-Run states: INIT (waiting for every node's READY heartbeat), READY, RUN, STOP and
-FAULT. In lockstep it releases cycle k + 1 once cycle k's control-bus traffic is
-complete (six JOINT_STATEs, and the TORQUE_CMD under CT/RCT). No node can run
-ahead: a joint controller cannot compute k + 1 before the plant has published the
-encoder counts that end cycle k. In realtime the shell calls `poll` on a 2 ms
-schedule of absolute release times.
+Run states: INIT (waiting for every node's READY heartbeat), RUN, STOP and FAULT. In
+lockstep it releases cycle k + 1 once cycle k's control-bus traffic is complete (six
+JOINT_STATEs, and the TORQUE_CMD under CT/RCT). No node can run ahead: a joint
+controller cannot compute k + 1 before the plant has published the encoder counts
+that end cycle k. In realtime it is time-triggered: its timer releases cycle k at
+t0 + k T on the absolute schedule, and everything it takes (heartbeats, statistics,
+EMCY) waits in mailboxes that it reads when the timer fires.
 
 The supervisor sits on the control bus only. The plant is not a node of the real
 control computer; a joint controller reports READY only once it reads its encoder,
@@ -16,42 +17,69 @@ from __future__ import annotations
 
 import numpy as np
 
+from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
-from hil.node import COMMANDS, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
+from hil.node import COMMANDS, IDLE_S, NEVER, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
 from hil.trajectory import Trajectory
 
 SETPOINT_PHASE = 0.6  # realtime: setpoints go out at 60 % of the period, after the torques
+START_DELAY_S = 0.02  # realtime: cycle 0 starts this long after START, once every node has it
+STATS_WAIT_S = 2.0  # after the run: how long to wait for every node's STATS before SHUTDOWN
+STATS_POLL_S = 0.005
+EMCY_TEXT = {1: "deadline missed"}
+MAX_EVENTS = 10_000
 
 
 class Supervisor(NodeBase):
-    def __init__(self, cfg: RunConfig, traj: Trajectory, nodes: list[str]) -> None:
-        super().__init__("supervisor", traj.n_steps)
+    def __init__(self, cfg: RunConfig, traj: Trajectory, nodes: list[str], codec: Codec) -> None:
+        super().__init__("supervisor", traj.n_steps, codec)
         self.traj = traj
         self.n = traj.n_joints
         self.realtime = cfg.run.mode == "realtime"
         self.T = cfg.run.period_s
         self.seed = cfg.run.seed
         self.hb_timeout = cfg.timing.heartbeat_timeout_s
+        self.start_timeout = cfg.timing.start_timeout_s
         self.hb_every = cfg.timing.heartbeat_cycles
+        # The release is the one timer that must be punctual: sleep to this much before it, then spin.
+        self.spin_s = cfg.timing.spin_us * 1e-6 if self.realtime else 0.0
         self.peers = [p for p in nodes if p not in ("supervisor", "plant")]
         self.uses_dynamics = parse_scheme(cfg.run.scheme).uses_dynamics
         self.peer_state = {p: "UNKNOWN" for p in self.peers}
         self.peer_seen: dict[str, float] = {}
         self.stats_in: dict[str, dict[str, float]] = {}
         self.events: list[dict] = []
+        self.failure: str | None = None
         by_label = {dbc_label(p): p for p in self.peers}
         self.hb_names = {f"HEARTBEAT_{lbl}": p for lbl, p in by_label.items()}
         self.stats_names = {f"STATS_{lbl}": p for lbl, p in by_label.items()}
         self.emcy_names = {f"EMCY_{lbl}": p for lbl, p in by_label.items()}
         self.state_names = {f"JOINT_STATE_J{j}": j - 1 for j in range(1, self.n + 1)}
-        # The cycle's traffic is the lockstep barrier; in realtime the supervisor is timed
-        # by its clock alone and takes none of it (each frame taken is a wake-up).
-        barrier = () if self.realtime else (*self.state_names, "TORQUE_CMD")
-        self.inputs = frozenset({*self.hb_names, *self.stats_names, *self.emcy_names, *barrier})
+        self.handlers = {
+            **dict.fromkeys(self.hb_names, self.on_heartbeat),
+            **dict.fromkeys(self.stats_names, self.on_stats),
+            **dict.fromkeys(self.emcy_names, self.on_emcy),
+        }
+        if self.realtime:
+            # Timed by its clock alone: what it takes is read when the timer fires (each frame
+            # that woke it would be a wake-up on the 2 ms path).
+            self.mailbox = frozenset(self.handlers)
+        else:
+            # The cycle's traffic is the lockstep barrier.
+            self.handlers.update(dict.fromkeys(self.state_names, self.on_state))
+            self.handlers["TORQUE_CMD"] = self.on_state
+        self._Sync = codec.frame("SYNC")
+        self._RunControl = codec.frame("RUN_CONTROL")
+        self._Setpoint = [codec.frame(f"SETPOINT_J{j}") for j in range(1, self.n + 1)]
+        # Python floats: indexing numpy arrays on the 2 ms path would make numpy scalars.
+        self._q, self._qd, self._qdd = traj.q.tolist(), traj.qd.tolist(), traj.qdd.tolist()
         self.cycle = -1
         self.seen = np.zeros(self.n + 1, dtype=bool)  # six joint states, then the torque frame
         self.t0 = 0.0
+        self.t_boot: float | None = None
+        self.t_finish = 0.0
+        self.watch_due = 0.0
         self.setpoints_due = -1  # realtime: the cycle whose setpoints are still to be sent
         self.finished = False
         self.state = "INIT"
@@ -61,18 +89,22 @@ class Supervisor(NodeBase):
         return all(s == "READY" for s in self.peer_state.values())
 
     def start(self, now: float) -> list[Frame]:
+        """START, and the setpoints of cycle 0; cycle 0 itself is released at `now`."""
         self.state = "RUN"
         self.event(now, "run", f"start: {self.n_cycles} cycles")
         self.t0 = now
+        self.watch_due = now + IDLE_S
         return [self._run_control("START"), *self._setpoints(0)]
 
     def first_release(self, now: float) -> list[Frame]:
-        """Lockstep: cycle 0 (realtime releases every cycle from `poll`)."""
+        """Lockstep: cycle 0 (realtime releases every cycle from its timer)."""
         return [] if self.realtime else self._release(0, now)
 
     def stop(self, now: float, reason: str = "done") -> list[Frame]:
         self.state = "STOP" if reason == "done" else "FAULT"
+        self.exit_code = 0 if reason == "done" else 1
         self.finished = True
+        self.t_finish = self.watch_due = now
         self.event(now, "run", f"stop: {reason}")
         return [self._run_control("STOP")]
 
@@ -84,18 +116,14 @@ class Supervisor(NodeBase):
         self.events.append({"cycle": self.cycle, "t": self.cycle * self.T, "wall": now, "kind": kind, "text": text})
 
     def _run_control(self, cmd: str) -> Frame:
-        return ("RUN_CONTROL", {"command": COMMANDS[cmd], "state": STATES[self.state],
-                                "n_cycles": self.n_cycles, "seed": self.seed})
+        return self._RunControl(command=COMMANDS[cmd], state=STATES[self.state], n_cycles=self.n_cycles,
+                                seed=self.seed)
 
     def _setpoints(self, k: int) -> list[Frame]:
         if k >= self.n_cycles:
             return []
-        tr = self.traj
-        return [
-            (f"SETPOINT_J{j + 1}", {"cycle": k & 0xFFFF, "q_d": float(tr.q[k, j]), "qd_d": float(tr.qd[k, j]),
-                                    "qdd_d": float(tr.qdd[k, j])})
-            for j in range(self.n)
-        ]
+        q, qd, qdd, c = self._q[k], self._qd[k], self._qdd[k], k & 0xFFFF
+        return [sp(cycle=c, q_d=q[j], qd_d=qd[j], qdd_d=qdd[j]) for j, sp in enumerate(self._Setpoint)]
 
     def _release(self, k: int, now: float) -> list[Frame]:
         """SYNC of cycle k. The setpoints of k + 1 follow a cycle ahead: at once in lockstep;
@@ -104,82 +132,108 @@ class Supervisor(NodeBase):
         self.cycle = k
         self.seen[:] = False
         self.seen[self.n] = not self.uses_dynamics
-        out: list[Frame] = [("SYNC", {"cycle": k}), *self.periodic_heartbeat(k)]
+        out: list[Frame] = [self._Sync(cycle=k), *self.periodic_heartbeat(k)]
         if self.realtime:
             self.setpoints_due = k + 1
         else:
             out += self._setpoints(k + 1)
         return out
 
-    # -- frames -----------------------------------------------------------------
-    def on_frame(self, name: str, sig: dict[str, float], now: float) -> list[Frame]:
-        j = self.state_names.get(name, self.n if name == "TORQUE_CMD" else None)
-        if j is not None:
-            if self.realtime or self.state != "RUN" or self.finished:
-                return []
-            if unwrap16(int(sig["cycle"]), max(self.cycle, 0)) != self.cycle:
-                return []
-            self.seen[j] = True
-            if not self.seen.all():
-                return []
-            self.timing.record(self.cycle, 0.0, 0.0)
-            if self.cycle + 1 >= self.n_cycles:
-                self.cycle += 1
-                return self.stop(now)
-            return self._release(self.cycle + 1, now)
-        peer = self.hb_names.get(name)
-        if peer is not None:
-            st = STATE_NAMES.get(int(sig["state"]), "UNKNOWN")
-            if st != self.peer_state[peer]:
-                self.event(now, "state", f"{peer}: {self.peer_state[peer]} -> {st}")
-            self.peer_state[peer] = st
-            self.peer_seen[peer] = now
+    # -- timers -----------------------------------------------------------------
+    def idle(self, now: float) -> list[Frame]:
+        """INIT: heartbeats until every peer is READY, then START."""
+        if self.t_boot is None:
+            self.t_boot = now
+        if self.all_ready():
+            t0 = now + START_DELAY_S if self.realtime else now
+            return self.start(t0) + self.first_release(now)
+        if now - self.t_boot > self.start_timeout:
+            missing = [p for p, s in self.peer_state.items() if s != "READY"]
+            self.failure = f"nodes not ready after {self.start_timeout:g} s: {missing}"
+            self.event(now, "fault", self.failure)
+            self.state, self.exit_code, self.done = "FAULT", 3, True
             return []
-        peer = self.stats_names.get(name)
-        if peer is not None:
-            self.stats_in[peer] = dict(sig)
-            return []
-        peer = self.emcy_names.get(name)
-        if peer is not None:
-            code = int(sig["code"])
-            what = {0: f"error reset after {int(sig['info'])} cycles", 1: "deadline missed"}.get(code, f"code {code}")
-            if len(self.events) < 10_000:
-                self.events.append({"cycle": int(sig["cycle"]), "t": int(sig["cycle"]) * self.T, "wall": now,
-                                    "kind": "emcy", "text": f"{peer}: {what}", "code": code,
-                                    "joint": int(sig["joint"])})
-            return []
-        return []
+        return [self.heartbeat()]
 
-    def poll(self, now: float) -> list[Frame]:
+    def cycle_timer(self) -> float:
+        if self.done:
+            return NEVER
+        t = self.watch_due
+        if self.finished:
+            return t
+        if self.realtime:
+            t = min(t, self.t0 + (self.cycle + 1) * self.T)
+            if self.setpoints_due >= 0:
+                t = min(t, self.t0 + (self.cycle + SETPOINT_PHASE) * self.T)
+        return t
+
+    def on_cycle_timer(self, now: float) -> list[Frame]:
+        if self.finished:
+            # Collect every node's STATS frame, then shut the stack down.
+            if self.expected_stats() or now - self.t_finish > STATS_WAIT_S:
+                return self.shutdown()
+            self.watch_due = now + STATS_POLL_S
+            return []
         out: list[Frame] = []
-        if self.state == "RUN" and self.realtime and not self.finished:
-            if self.setpoints_due >= 0 and now >= self._setpoint_time():
+        if self.realtime:
+            if self.setpoints_due >= 0 and now >= self.t0 + (self.cycle + SETPOINT_PHASE) * self.T:
                 out += self._setpoints(self.setpoints_due)
                 self.setpoints_due = -1
             k = self.cycle + 1
             due = self.t0 + k * self.T
             if now >= due:
                 if k >= self.n_cycles:
-                    return self.stop(now)
+                    return out + self.stop(now)
                 self.timing.record(k, (now - due) * 1e6, 0.0)
                 out += self._release(k, now)
-        if self.state == "RUN" and not self.finished:
+        if now >= self.watch_due:
+            self.watch_due = now + IDLE_S
             for p, seen in self.peer_seen.items():
                 if now - seen > self.hb_timeout:
                     self.event(now, "fault", f"{p}: heartbeat lost for {now - seen:.2f} s")
                     return out + self.stop(now, reason=f"{p} lost")
         return out
 
-    def next_release(self) -> float:
-        return self.t0 + (self.cycle + 1) * self.T
+    # -- frames -----------------------------------------------------------------
+    def on_state(self, f: Frame, now: float) -> list[Frame]:
+        """Lockstep barrier: a JOINT_STATE or the TORQUE_CMD of the current cycle."""
+        if self.state != "RUN" or self.finished:
+            return []
+        if unwrap16(f.cycle, max(self.cycle, 0)) != self.cycle:
+            return []
+        self.seen[self.state_names.get(f.NAME, self.n)] = True
+        if not self.seen.all():
+            return []
+        self.timing.record(self.cycle, 0.0, 0.0)
+        if self.cycle + 1 >= self.n_cycles:
+            self.cycle += 1
+            return self.stop(now)
+        return self._release(self.cycle + 1, now)
 
-    def _setpoint_time(self) -> float:
-        return self.t0 + (self.cycle + SETPOINT_PHASE) * self.T
+    def on_heartbeat(self, f: Frame, now: float) -> list[Frame]:
+        peer = self.hb_names[f.NAME]
+        st = STATE_NAMES.get(f.state, "UNKNOWN")
+        if st != self.peer_state[peer]:
+            self.event(now, "state", f"{peer}: {self.peer_state[peer]} -> {st}")
+        self.peer_state[peer] = st
+        self.peer_seen[peer] = now
+        return []
 
-    def next_timer(self) -> float:
-        """The earliest wall time `poll` has something to do (realtime)."""
-        t = self.next_release()
-        return min(t, self._setpoint_time()) if self.setpoints_due >= 0 else t
+    def on_stats(self, f: Frame, now: float) -> list[Frame]:
+        self.stats_in[self.stats_names[f.NAME]] = f._asdict()
+        return []
+
+    def on_emcy(self, f: Frame, now: float) -> list[Frame]:
+        peer = self.emcy_names[f.NAME]
+        what = f"error reset after {f.info} cycles" if f.code == 0 else EMCY_TEXT.get(f.code, f"code {f.code}")
+        if len(self.events) < MAX_EVENTS:
+            self.events.append({"cycle": f.cycle, "t": f.cycle * self.T, "wall": now, "kind": "emcy",
+                                "text": f"{peer}: {what}", "code": f.code, "joint": f.joint})
+        return []
+
+    def report(self) -> dict:
+        return {"events": self.events, "stats_frames": self.stats_in, "peer_state": self.peer_state,
+                "failure": self.failure}
 
     def expected_stats(self) -> bool:
         return all(p in self.stats_in for p in self.peers)
@@ -187,4 +241,3 @@ class Supervisor(NodeBase):
     def traces(self) -> dict[str, np.ndarray]:
         tr = self.traj
         return {"t": np.asarray(tr.t), "q_d": np.asarray(tr.q), "qd_d": np.asarray(tr.qd), "qdd_d": np.asarray(tr.qdd)}
-

@@ -1,0 +1,130 @@
+"""The bus tap: a CAN analyser on every bus, as its own low-priority process.
+
+It writes every frame to the candump logs DIR/ctrl.log and DIR/wiring.log line by
+line (so they survive a crash of anything, itself included), measures each bus's
+load in every 2 ms cycle, and tells the launcher when the supervisor's START went
+by. It is off the 2 ms path: no node waits for it, it runs at the lowest priority,
+and its sockets' 4 MiB buffers carry it over any stall.
+"""
+
+from __future__ import annotations
+
+import json
+import resource
+import signal
+import time
+from pathlib import Path
+
+import numpy as np
+
+from hil.bus.codec import default_codec
+from hil.bus.load import BusLoad
+from hil.bus.log import open_log_writer
+from hil.bus.open import open_bus
+from hil.bus.udp_loopback import accept_ids
+from hil.config import RunConfig
+from hil.node import COMMANDS
+
+BUS_LOAD_FILE = "bus_load.npz"
+TAP_FILE = "bus_tap.json"
+BUSES = ("ctrl", "wiring")
+POLL_S = 0.005  # the sockets' 4 MiB buffers hold about 200 cycles
+
+
+class BusTap:
+    def __init__(self, cfg: RunConfig, out: Path) -> None:
+        self.cfg = cfg
+        self.out = out
+        codec = self.codec = default_codec()
+        # Accept the DBC's frames of each bus, not all 2048 ids: every id joined is a
+        # multicast membership each sender's kernel walks on every send.
+        ids = {b: accept_ids([codec.frame_id(n) for n in codec.names() if codec.bus_of(n) == b or n == "RUN_CONTROL"])
+               for b in BUSES}
+        self.buses = {b: open_bus(getattr(cfg.bus, b), b, ids[b]) for b in BUSES}
+        self.by_fd = {bus.fileno(): b for b, bus in self.buses.items()}
+        self.writers = {b: open_log_writer(out / f"{b}.log", channel=b) for b in BUSES}
+        self.load = {b: BusLoad(getattr(cfg.bus, b).bitrate, getattr(cfg.bus, b).data_bitrate, cfg.run.period_s)
+                     for b in BUSES}
+        # Each bus's own first frame of a cycle closes the previous cycle; frames of two
+        # sockets arrive in no fixed order relative to each other.
+        self.marker = {"ctrl": codec.frame_id("SYNC"), "wiring": codec.frame_id("ENCODER_J1")}
+        self.run_control_id = codec.frame_id("RUN_CONTROL")
+        self.frames = dict.fromkeys(BUSES, 0)
+        self.opened = dict.fromkeys(BUSES, False)
+        self.cpu_at_start: float | None = None
+        self.cpu_at_stop: float | None = None
+        self.stopping = False
+
+    def run(self, started: object | None = None) -> int:
+        """Until SIGTERM: log, measure, and set `started` (an Event) at the run's START."""
+        def stop(signum: int, frame: object) -> None:
+            self.stopping = True
+
+        signal.signal(signal.SIGTERM, stop)
+        self.started = started
+        try:
+            while not self.stopping:
+                # Polled, not woken: a tap waiting in select would be woken by every frame, and
+                # each such wake-up costs the frame's sender as much as the tap.
+                time.sleep(POLL_S)
+                for b in BUSES:
+                    self._drain(b)
+            for b in BUSES:  # what came in after the last look
+                self._drain(b)
+        finally:
+            self.close()
+        return 0
+
+    def _drain(self, b: str) -> None:
+        bus, writer, load = self.buses[b], self.writers[b], self.load[b]
+        codec, marker = self.codec, self.marker[b]
+        while (msg := bus.recv(0.0)) is not None:
+            self.frames[b] += 1
+            writer(msg)
+            fid = msg.arbitration_id
+            if fid == self.run_control_id and b == "ctrl":
+                cmd = codec.unpack(fid, msg.data).command
+                if cmd == COMMANDS["START"]:
+                    self.cpu_at_start = _cpu()
+                    if self.started is not None:
+                        self.started.set()  # type: ignore[attr-defined]
+                elif cmd == COMMANDS["STOP"]:
+                    self.cpu_at_stop = _cpu()
+            # The plant republishes its cycle-0 encoders while it waits: that is no cycle. The
+            # frame's own cycle number decides, whatever order the tap reads its sockets in.
+            if fid == marker and (b == "ctrl" or codec.unpack(fid, msg.data).cycle > 0):
+                if self.opened[b]:
+                    load.end_cycle()
+                else:
+                    load.reset_cycle()  # boot traffic before the first cycle
+                    self.opened[b] = True
+            load.add(msg)
+
+    def close(self) -> None:
+        summary = {}
+        for b, bus in self.buses.items():
+            self.writers[b].stop()
+            bus.shutdown()
+            s = getattr(self.cfg.bus, b)
+            ld = self.load[b]
+            summary[b] = {"mean": ld.mean, "p99": ld.p99, "max": ld.max, "cycles": ld.cycles, "frames": self.frames[b],
+                          "bitrate": s.bitrate, "data_bitrate": s.data_bitrate if s.fd else None}
+        # Beside the traces, not in them: which cycle a frame is counted in depends on the
+        # order the tap reads sockets in, so these are measured, not reproducible bit for bit.
+        per_cycle = {f"bus_load_{b}": np.asarray(ld.loads, dtype=float) for b, ld in self.load.items()}
+        tmp = self.out / "bus_load.tmp.npz"
+        np.savez(tmp, **per_cycle)
+        tmp.replace(self.out / BUS_LOAD_FILE)
+        run_cpu = None
+        if self.cpu_at_start is not None:
+            run_cpu = (self.cpu_at_stop if self.cpu_at_stop is not None else _cpu()) - self.cpu_at_start
+        record = {"name": "bus_tap", "bus": summary, "cpu_s": _cpu(), "cpu_run_s": run_cpu}
+        d = self.out / "nodes"
+        d.mkdir(parents=True, exist_ok=True)
+        (d / f"{TAP_FILE}.tmp").write_text(json.dumps(record, indent=1, default=float))
+        (d / f"{TAP_FILE}.tmp").replace(d / TAP_FILE)
+
+
+def _cpu() -> float:
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
