@@ -96,7 +96,7 @@ class NodeBase:
     override `cycle_timer`/`on_cycle_timer` (the node's timers while the run is on).
     """
 
-    #: of the frames handled, the ones a realtime shell only polls (a CAN mailbox without
+    #: of the frames handled, the ones the shell only polls (a CAN mailbox without
     #: interrupt): they are read when another input or a timer wakes the node, never wake it.
     mailbox: frozenset[str] = frozenset()
 

@@ -10,7 +10,7 @@ import can
 from can.typechecking import CanFilters
 
 from hil.bus.settings import BusSettings
-from hil.bus.udp_loopback import NEED_FILTERS, LoopbackMulticastBus
+from hil.bus.udp_loopback import NEED_FILTERS, LoopbackMulticastBus, _set_rcvbuf
 
 log = logging.getLogger("hil.bus")
 
@@ -59,7 +59,8 @@ def resolve_interface(settings: BusSettings, name: str | None = None) -> str:
     return "udp_multicast"
 
 
-def open_bus(settings: BusSettings, name: str, can_filters: CanFilters | None = None) -> can.BusABC:
+def open_bus(settings: BusSettings, name: str, can_filters: CanFilters | None = None,
+             rcvbuf: int | None = None) -> can.BusABC:
     """Open the bus called ``name`` (e.g. "ctrl"); raises BusOpenError instead of bare OSErrors.
 
     ``can_filters`` (python-can format, see ``hil.bus.udp_loopback.accept_ids``) are the node's acceptance
@@ -74,7 +75,10 @@ def open_bus(settings: BusSettings, name: str, can_filters: CanFilters | None = 
         raise BusOpenError(f"bus {name}: {NEED_FILTERS}") from ValueError(NEED_FILTERS)
     kind = resolve_interface(settings, name)
     if kind == "socketcan":
-        return _open_socketcan(settings, name, can_filters)
+        bus = _open_socketcan(settings, name, can_filters)
+        if rcvbuf:
+            _set_rcvbuf(bus.socket, rcvbuf)  # type: ignore[attr-defined]
+        return bus
     try:
         return LoopbackMulticastBus(
             channel=settings.group,
@@ -85,6 +89,7 @@ def open_bus(settings: BusSettings, name: str, can_filters: CanFilters | None = 
             bus_name=name,
             filtering=settings.filtering,
             can_filters=can_filters,
+            **({"rcvbuf": rcvbuf} if rcvbuf else {}),
         )
     except (OSError, can.CanError, ValueError) as exc:
         raise BusOpenError(f"bus {name}: cannot open udp_loopback {settings.group}:{settings.port}: {exc}") from exc

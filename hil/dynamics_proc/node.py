@@ -43,8 +43,9 @@ class Dynamics(NodeBase):
         self.index = {nm: j for j, nm in enumerate(self.names)}
         self.handlers = {"SYNC": self.on_sync, "RUN_CONTROL": self.on_run_control,
                          **dict.fromkeys(self.names, self.on_state)}
-        # SYNC only times the cycle (its arrival is the kernel's timestamp, wherever it waits):
-        # in realtime it waits in a mailbox, so the joint states alone wake the coprocessor.
+        # SYNC only times the cycle (its arrival is the kernel's timestamp, wherever it waits, and it
+        # is in before any joint state of its cycle): it waits in a mailbox, so the joint states
+        # alone wake the coprocessor.
         self.mailbox = frozenset({"SYNC"})
         self._Torque = codec.frame("TORQUE_CMD")
         # Built positionally from the codes, so the layout is checked once here.

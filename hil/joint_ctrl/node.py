@@ -51,8 +51,10 @@ class JointCtrl(NodeBase):
             "SETPOINT" + sfx: self.on_setpoint,
             "ENCODER" + sfx: self.on_encoder,
         }
-        # Setpoint and encoder are needed only at SYNC: in realtime they wait in mailboxes.
-        self.mailbox = frozenset({"SETPOINT" + sfx, "ENCODER" + sfx})
+        # Setpoints come a cycle ahead, from the supervisor that sends SYNC: they wait in a mailbox
+        # and are read when SYNC wakes the controller. So does the encoder count in realtime (it is
+        # needed only at SYNC); in lockstep the count wakes it, since it may come after SYNC.
+        self.mailbox = frozenset({"SETPOINT" + sfx, *(("ENCODER" + sfx,) if self.realtime else ())})
         self._State, self._Dac = codec.frame("JOINT_STATE" + sfx), codec.frame("DAC" + sfx)
         self.code_field = f"tau_code_{joint}"
         # Setpoints arrive a cycle ahead: keep a small ring indexed by cycle (Python floats: no

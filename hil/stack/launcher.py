@@ -72,6 +72,7 @@ def _child(proc: Process, cfg: RunConfig, out: Path, started: object, ready: obj
         from hil.stack.tap import BusTap
 
         tap = BusTap(cfg, out)
+        tap.sched = sched
         ready.set()  # type: ignore[attr-defined]
         rc = tap.run(started)
     else:

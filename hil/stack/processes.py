@@ -39,8 +39,10 @@ class Process:
 
 
 PROCESSES: tuple[Process, ...] = (
-    # First, so that it logs the stack's first frame.
-    Process("bus_tap", "CAN analyser: candump logs and per-cycle bus load", 0, nice=19, kind="tap"),
+    # First, so that it logs the stack's first frame. FIFO 1 in realtime: below every node, above
+    # anything else on the machine, so that no other load can starve it into losing frames; it
+    # polls every 5 ms rather than being woken by each frame (see hil.stack.tap).
+    Process("bus_tap", "CAN analyser: candump logs and per-cycle bus load", 1, nice=10, kind="tap"),
     Process("plant", "the arm's physics behind the DAC/encoder wiring", 40),
     *(Process(f"joint_{j}", f"TMS-320 joint controller {j}", 60 - j) for j in range(1, 7)),
     Process("dynamics", "Marinc Newton-Euler coprocessor", 50),

@@ -7,7 +7,7 @@ declarations:
 * `handlers`: the frames it takes. They become the buses' acceptance filters (in
   the kernel, as a CAN controller's are), and each received frame goes by CAN id
   straight to its handler, decoded from the DBC into the frame's named tuple.
-* `mailbox`: of those, the frames it only polls (realtime): they wait on a second,
+* `mailbox`: of those, the frames it only polls: they wait on a second,
   unselected bus object and are read whenever the node wakes for something else.
 * `next_timer`/`on_timer`: its timers. The shell waits for the earliest of them or
   for a frame, with `select` (microsecond timeouts) or, for a node that takes no
@@ -96,9 +96,9 @@ class Shell:
     # -- buses ------------------------------------------------------------------------------
     def open(self) -> None:
         node = self.node
-        # Realtime with filtering by groups: frames the node only polls get a bus object of
-        # their own, outside the select, so they never wake the process.
-        polled = self.realtime and all(getattr(self.cfg.bus, b).filtering == "groups" for b in buses_of(self.role))
+        # Filtering by groups (or SocketCAN): frames the node only polls get a bus object of their
+        # own, outside the select, so they never wake the process.
+        polled = all(getattr(self.cfg.bus, b).filtering == "groups" for b in buses_of(self.role))
         mailbox = node.mailbox if polled else frozenset()
         bs = buses_of(self.role)
         # A node on both buses takes the run commands from the control bus only: the copy on the

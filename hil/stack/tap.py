@@ -28,7 +28,9 @@ from hil.node import COMMANDS
 BUS_LOAD_FILE = "bus_load.npz"
 TAP_FILE = "bus_tap.json"
 BUSES = ("ctrl", "wiring")
-POLL_S = 0.005  # the sockets' 4 MiB buffers hold about 200 cycles
+POLL_S = 0.005
+# Its sockets hold about 4000 cycles' frames: seconds of starvation lose nothing (root: SO_RCVBUFFORCE).
+RCVBUF_BYTES = 64 * 1024 * 1024
 
 
 class BusTap:
@@ -40,7 +42,7 @@ class BusTap:
         # multicast membership each sender's kernel walks on every send.
         ids = {b: accept_ids([codec.frame_id(n) for n in codec.names() if codec.bus_of(n) == b or n == "RUN_CONTROL"])
                for b in BUSES}
-        self.buses = {b: open_bus(getattr(cfg.bus, b), b, ids[b]) for b in BUSES}
+        self.buses = {b: open_bus(getattr(cfg.bus, b), b, ids[b], rcvbuf=RCVBUF_BYTES) for b in BUSES}
         self.by_fd = {bus.fileno(): b for b, bus in self.buses.items()}
         self.writers = {b: open_log_writer(out / f"{b}.log", channel=b) for b in BUSES}
         self.load = {b: BusLoad(getattr(cfg.bus, b).bitrate, getattr(cfg.bus, b).data_bitrate, cfg.run.period_s)
@@ -49,11 +51,17 @@ class BusTap:
         # sockets arrive in no fixed order relative to each other.
         self.marker = {"ctrl": codec.frame_id("SYNC"), "wiring": codec.frame_id("ENCODER_J1")}
         self.run_control_id = codec.frame_id("RUN_CONTROL")
+        # After STOP only the run's last cycle is still on the wires; the nodes' statistics and
+        # heartbeats that answer STOP are not part of any cycle, nor is STOP itself.
+        self.after_stop = frozenset(codec.frame_id(n) for n in codec.names()
+                                    if n == "RUN_CONTROL" or n.startswith(("STATS_", "HEARTBEAT_", "EMCY_")))
+        self.stopped = dict.fromkeys(BUSES, False)
         self.frames = dict.fromkeys(BUSES, 0)
         self.opened = dict.fromkeys(BUSES, False)
         self.cpu_at_start: float | None = None
         self.cpu_at_stop: float | None = None
         self.stopping = False
+        self.sched: dict | None = None  # what the launcher got for this process
 
     def run(self, started: object | None = None) -> int:
         """Until SIGTERM: log, measure, and set `started` (an Event) at the run's START."""
@@ -82,14 +90,18 @@ class BusTap:
             self.frames[b] += 1
             writer(msg)
             fid = msg.arbitration_id
-            if fid == self.run_control_id and b == "ctrl":
+            if fid == self.run_control_id:
                 cmd = codec.unpack(fid, msg.data).command
-                if cmd == COMMANDS["START"]:
+                if cmd == COMMANDS["STOP"]:
+                    self.stopped[b] = True
+                    if b == "ctrl":
+                        self.cpu_at_stop = _cpu()
+                elif cmd == COMMANDS["START"] and b == "ctrl":
                     self.cpu_at_start = _cpu()
                     if self.started is not None:
                         self.started.set()  # type: ignore[attr-defined]
-                elif cmd == COMMANDS["STOP"]:
-                    self.cpu_at_stop = _cpu()
+            if self.stopped[b] and fid in self.after_stop:
+                continue
             # The plant republishes its cycle-0 encoders while it waits: that is no cycle. The
             # frame's own cycle number decides, whatever order the tap reads its sockets in.
             if fid == marker and (b == "ctrl" or codec.unpack(fid, msg.data).cycle > 0):
@@ -118,7 +130,7 @@ class BusTap:
         run_cpu = None
         if self.cpu_at_start is not None:
             run_cpu = (self.cpu_at_stop if self.cpu_at_stop is not None else _cpu()) - self.cpu_at_start
-        record = {"name": "bus_tap", "bus": summary, "cpu_s": _cpu(), "cpu_run_s": run_cpu}
+        record = {"name": "bus_tap", "bus": summary, "cpu_s": _cpu(), "cpu_run_s": run_cpu, "sched": self.sched}
         d = self.out / "nodes"
         d.mkdir(parents=True, exist_ok=True)
         (d / f"{TAP_FILE}.tmp").write_text(json.dumps(record, indent=1, default=float))

@@ -61,14 +61,17 @@ class Supervisor(NodeBase):
             **dict.fromkeys(self.stats_names, self.on_stats),
             **dict.fromkeys(self.emcy_names, self.on_emcy),
         }
-        if self.realtime:
-            # Timed by its clock alone: what it takes is read when the timer fires (each frame
-            # that woke it would be a wake-up on the 2 ms path).
-            self.mailbox = frozenset(self.handlers)
-        else:
-            # The cycle's traffic is the lockstep barrier.
+        # Heartbeats, statistics and EMCY never wake it: they are read whenever it wakes (its
+        # timers, or in lockstep the cycle's traffic), as a CAN controller's mailboxes would be.
+        self.mailbox = frozenset(self.handlers)
+        if not self.realtime:
+            # Lockstep: the cycle's traffic is the barrier. Under CT/RCT the TORQUE_CMD alone wakes
+            # it: the coprocessor sent it after all six joint states, which were in by then.
             self.handlers.update(dict.fromkeys(self.state_names, self.on_state))
-            self.handlers["TORQUE_CMD"] = self.on_state
+            if self.uses_dynamics:
+                self.handlers["TORQUE_CMD"] = self.on_state
+                self.mailbox |= frozenset(self.state_names)
+        # In realtime it is timed by its clock alone and takes none of the cycle's traffic.
         self._Sync = codec.frame("SYNC")
         self._RunControl = codec.frame("RUN_CONTROL")
         self._Setpoint = [codec.frame(f"SETPOINT_J{j}") for j in range(1, self.n + 1)]
