@@ -68,7 +68,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return bench_dynamics()
     from hil.bench.loop import main as bench_loop
 
-    return bench_loop(seconds=args.seconds)
+    return bench_loop(json_path=args.json, load=args.load)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -99,7 +99,10 @@ def parser() -> argparse.ArgumentParser:
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=("dynamics", "loop"))
-    b.add_argument("--seconds", type=float, default=3.5, help="loop: length of each timed run")
+    b.add_argument("--json", metavar="PATH", default=None, help="loop: write every figure, target and verdict "
+                   "as JSON to PATH")
+    b.add_argument("--load", action="store_true", help="loop: one more realtime run beside a CPU hog (one busy "
+                   "loop per CPU), to show how the scheduling degrades")
     b.set_defaults(fn=cmd_bench)
     return p
 

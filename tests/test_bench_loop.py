@@ -1,80 +1,336 @@
-"""`hil bench loop`: the cyclictest parser on canned output, and the table without the real runs."""
+"""`hil bench loop`: parsing, figures and verdicts on canned data (no stack), and one real run.
+
+The real run checks the JSON's shape only: the speed targets belong in the benchmark's output, not in
+asserts (the shared VM decides them as much as the code does).
+"""
 
 from __future__ import annotations
 
+import inspect
 import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
+import pytest
 from rich.console import Console
 
 from hil.bench import loop
 
-# rt-tests 2.4 `cyclictest -q -m -t 1 -i 2000 -l 100 -h 2000`, empty buckets left out.
-CANNED = """\
-# /dev/cpu_dma_latency set to 0us
-# Histogram
-000000 000000
-000010 000050
-000011 000030
-000020 000017
-000150 000001
-001999 000000
-# Total: 000000098
-# Min Latencies: 00010
-# Avg Latencies: 00015
-# Max Latencies: 02500
-# Histogram Overflows: 00002
-# Histogram Overflow at cycle number:
-# Thread 0: 00046 00047
-"""
+PERIOD = 0.002
+T0, T1 = 100.0, 103.5  # the canned realtime run phase, CLOCK_MONOTONIC
+FIFO80 = {"policy": "SCHED_FIFO", "priority": 80}
 
 
-def test_parse_cyclictest_histogram() -> None:
-    r = loop.parse_cyclictest(CANNED, hist_us=2000)
-    assert len(r.hist) == 2000
-    assert (r.total, r.overflows, r.min_us, r.avg_us, r.max_us) == (98, 2, 10, 15, 2500)
-    assert r.samples == 100  # Total counts the histogram only; overflows come on top
-    assert r.quantile(0.5) == (10, False)
-    assert r.quantile(0.8) == (11, False)
-    assert r.quantile(0.97) == (20, False)
-    assert r.quantile(0.98) == (150, False)
-    assert r.quantile(0.99) == (2000, True)  # in the overflow: a lower bound
-    f = r.figures()
-    assert f["p50"] == 10.0 and f["p99"] == 2000.0 and f["max"] == 2500.0
-    assert r.text() == "10 / >2000 / >2000 / 2500"
+def _pcts(p50: float, p99: float) -> dict:
+    return {"p50": p50, "p99": p99, "p99.9": p99, "max": p99}
 
 
-def test_parse_empty() -> None:
-    r = loop.parse_cyclictest("cyclictest: no such option\n")
-    assert r.samples == 0 and r.quantile(0.99) == (None, False)
+def canned_summary(mode: str = "realtime", t0: float = T0, phase_s: float = 3.5, n: int = 1750) -> dict:
+    """What `hil run` writes, reduced to the keys the bench reads."""
+    fifo = mode == "realtime"
+
+    def sched(prio: int) -> dict:
+        return {"policy": "SCHED_FIFO", "priority": prio} if fifo else {"policy": "SCHED_OTHER", "nice": 0}
+
+    def node(name: str, prio: int, cpu: float, lateness: dict, wake: dict | None, exec_us: dict) -> dict:
+        return {"name": name, "cycles": n, "lateness_us": lateness, "exec_us": exec_us, "misses": 0,
+                "wake_lateness_us": wake or _pcts(None, None), "cpu_run_s": cpu, "sched": sched(prio)}
+
+    nodes = [node("supervisor", 80, 0.4, _pcts(40.0, 90.0), None, _pcts(0.0, 0.0)),
+             node("dynamics", 50, 0.3, _pcts(400.0, 500.0), _pcts(150.0, 300.0), _pcts(15.0, 20.0))]
+    nodes += [node(f"joint_{j}", 60 - j, 0.2, _pcts(0.0, 0.0), _pcts(100.0 + 10 * j, 200.0 + 10 * j), _pcts(8.0, 10.0))
+              for j in range(1, 7)]
+    nodes.append(node("plant", 40, 0.3, _pcts(0.0, 0.0), _pcts(130.0, 280.0), _pcts(70.0, 160.0)))
+    return {
+        "scheme": "CT3", "trajectory": "T1", "mode": mode, "cycles": n, "period_s": PERIOD, "complete": True,
+        "deadline": {"deadline_us": 1000.0, "cycles": n, "cycles_run": n, "misses": 3, "miss_rate": 3 / n,
+                     "torque_latency_us": _pcts(250.0, 700.0)},
+        "nodes": nodes,
+        "bus_tap": {"name": "bus_tap", "cpu_s": 0.6, "cpu_run_s": 0.5, "sched": sched(1)},
+        "launcher": {"cpu_s": 0.1, "run_s": phase_s + 0.5},
+        "events": [{"cycle": -1, "wall": t0, "kind": "run", "text": f"start: {n} cycles"},
+                   {"cycle": 3, "wall": t0 + 0.1, "kind": "emcy", "text": "joint_1: deadline missed"},
+                   {"cycle": n - 1, "wall": t0 + phase_s, "kind": "run", "text": "stop: done"}],
+        "scheduling": {nd["name"]: nd["sched"] for nd in nodes},
+        "exit": {"status": 0, "reason": "run complete"},
+        "startup_s": 0.9, "wall_s": phase_s + 2.0,
+    }
 
 
-def test_main_without_runs_prints_table() -> None:
-    buf = io.StringIO()
-    con = Console(file=buf, width=250, color_system=None)
-    assert loop.main(seconds=0.1, console=con, stack=False, cyclictest=False) == 0
-    out = buf.getvalue()
-    assert "machine: nproc" in out and "load average" in out
-    for row in ("lockstep real-time factor", "realtime dynamics deadline misses", "cyclictest wake-up latency"):
-        assert row in out
-    assert ">= 5x" in out and "< 1%" in out
+def canned_run(mode: str = "realtime", launch_before: float = 1.2, after: float = 0.8, **kw: object) -> loop.StackRun:
+    s = canned_summary(mode, **kw)  # type: ignore[arg-type]
+    run = loop.StackRun(mode, Path(f"/tmp/canned/{mode}"), rc=0, summary=s, busy=0.5)
+    t0, t1 = run.run_window
+    run.t_launch, run.t_exit = t0 - launch_before, t1 + after
+    return run
 
 
-def test_bench_ports_differ_from_defaults() -> None:
-    cfg = loop.bench_config("realtime")
+def canned_cyclictest(t_base: float = 98.0, inside_us: int = 40, outside_us: int = 5000) -> loop.CyclicResult:
+    """`cyclictest -v` lines, each read 3-11 ms after its wake-up; latencies high outside the run phase."""
+    lines = [(0.0 + t_base, "# /dev/cpu_dma_latency set to 0us"), (t_base, "Thread 0 Interval: 2000")]
+    for c in range(3000):
+        t = t_base + c * PERIOD
+        lat = inside_us if T0 <= t <= T1 else outside_us
+        lines.append((t + 0.003 + (c % 5) * 0.002, f"       0:    {c:5d}:    {lat:5d}"))
+    lines.append((t_base + 7.0, "       1:        0:      999"))  # another thread: not ours
+    lines.append((t_base + 7.0, "T: 0 ( 4242) P:80 I:2000 C:   3000 Min:     40 Act:   40 Avg:   40 Max:  5000"))
+    return loop.parse_cyclictest(lines, PERIOD)
+
+
+def evaluate(rt: loop.StackRun | None = None, ls: loop.StackRun | None = None, lo: loop.StackRun | None = None,
+             cyc: loop.CyclicResult | None = None, policy: dict | None = FIFO80, note: str = "ok",
+             ncpu: int = 2) -> dict[str, loop.Figure]:
+    figs = loop.evaluate(rt, ls, lo, cyc, note, policy, ncpu)
+    return {f.key: f for f in figs}
+
+
+# --- cyclictest -------------------------------------------------------------------------------------
+
+
+def test_parse_cyclictest_verbose_and_its_time_base() -> None:
+    r = canned_cyclictest()
+    assert r.n == 3000 and r.cycles[:3] == [0, 1, 2]
+    assert r.t_base == pytest.approx(98.003, abs=1e-9)  # the earliest read, 3 ms after the wake-up
+    inside = r.window(T0, T1)
+    assert 1745 <= len(inside) <= 1752
+    assert loop.pct(inside)["p99"] == 40.0  # the 5 ms wake-ups outside the run phase are cut out
+    assert loop.pct(r.window(None, None))["p99"] == 5000.0
+
+
+def test_parse_cyclictest_nothing() -> None:
+    r = loop.parse_cyclictest([(1.0, "cyclictest: unrecognized option '--nope'")], PERIOD)
+    assert r.n == 0 and r.t_base is None and r.window(0.0, 1.0) == []
+
+
+def test_bench_never_installs(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert "apt-get" not in inspect.getsource(loop)
+    monkeypatch.setenv("PATH", "/nonexistent")
+    exe, why = loop.find_cyclictest()
+    assert exe is None and "missing" in why
+
+
+# --- targets ----------------------------------------------------------------------------------------
+
+
+def test_judge() -> None:
+    assert loop.judge(0.01, "<=", 0.01) is True
+    assert loop.judge(0.011, "<=", 0.01) is False
+    assert loop.judge(3.0, ">=", 3.0) is True
+    assert loop.judge(2.9, ">=", 3.0) is False
+    assert loop.judge(None, "<=", 1.0) is None
+    assert loop.judge(1.0, None, None) is None
+    assert loop.judge(1.0, "<=", None) is None
+
+
+def test_targets_as_specified() -> None:
+    t = loop.TARGETS
+    assert list(t) == ["realtime_miss_rate", "realtime_latency_p50_us", "realtime_latency_p99_us",
+                       "release_lateness_p99_us", "cyclictest_p99_us", "stack_cpu_fraction", "lockstep_rtf",
+                       "startup_s", "lockstep_wall_s"]
+    assert (t["realtime_miss_rate"].op, t["realtime_miss_rate"].value) == ("<=", 0.01)
+    assert t["realtime_latency_p50_us"].value == 300.0 and t["realtime_latency_p99_us"].value == 800.0
+    assert t["stack_cpu_fraction"].value == 0.30
+    assert (t["lockstep_rtf"].op, t["lockstep_rtf"].value) == (">=", 3.0)
+    assert t["startup_s"].value == 1.5 and t["lockstep_wall_s"].value == 3.0
+    assert t["cyclictest_p99_us"].op is None
+    assert loop.RELEASE_VS_CYCLICTEST == 3.0
+    assert not hasattr(loop, "LOCKSTEP_RTF_TARGET")
+
+
+def test_figures_from_canned_runs() -> None:
+    rt = canned_run("realtime")
+    ls = canned_run("lockstep", t0=200.0, phase_s=1.0, launch_before=1.0, after=0.5)
+    f = evaluate(rt, ls, cyc=canned_cyclictest())
+    assert f["realtime_miss_rate"].value == pytest.approx(3 / 1750) and f["realtime_miss_rate"].met is True
+    assert f["realtime_latency_p50_us"].value == 250.0 and f["realtime_latency_p50_us"].met is True
+    assert f["realtime_latency_p99_us"].value == 700.0 and f["realtime_latency_p99_us"].met is True
+    assert f["cyclictest_p99_us"].value == 40.0 and f["cyclictest_p99_us"].met is None
+    rel = f["release_lateness_p99_us"]
+    assert rel.value == 90.0 and rel.target_value == 120.0 and rel.met is True  # 90 <= 3 x 40
+    # 0.4 + 0.3 + 6 x 0.2 + 0.3 (nodes) + 0.5 (tap) + 0.1 (launcher) = 2.8 CPU-s in 3.5 s on 2 CPUs
+    assert f["stack_cpu_fraction"].value == pytest.approx(0.4) and f["stack_cpu_fraction"].met is False
+    assert f["lockstep_rtf"].value == pytest.approx(1750 * PERIOD / 1.0) and f["lockstep_rtf"].met is True
+    assert f["startup_s"].value == pytest.approx(1.0) and f["startup_s"].met is True
+    assert f["lockstep_wall_s"].value == pytest.approx(2.5) and f["lockstep_wall_s"].met is True
+    assert not any(k.startswith("loaded_") for k in f)
+
+
+def test_release_lateness_against_cyclictest() -> None:
+    f = evaluate(canned_run(), cyc=canned_cyclictest(inside_us=20))
+    assert f["release_lateness_p99_us"].target_value == 60.0 and f["release_lateness_p99_us"].met is False
+    # without cyclictest: no verdict on either, and the row says why
+    f = evaluate(canned_run(), cyc=None, note="cyclictest missing (Debian rt-tests)")
+    assert f["cyclictest_p99_us"].value is None and f["cyclictest_p99_us"].met is None
+    assert "missing" in f["cyclictest_p99_us"].text
+    assert f["release_lateness_p99_us"].value == 90.0 and f["release_lateness_p99_us"].met is None
+    # cyclictest at another scheduling than the supervisor got: not comparable
+    f = evaluate(canned_run(), cyc=canned_cyclictest(), policy={"policy": "SCHED_OTHER", "nice": 0})
+    assert f["release_lateness_p99_us"].met is None
+    assert "differs" in f["release_lateness_p99_us"].why
+
+
+def test_cyclictest_window_falls_back_to_all_when_the_phase_has_none() -> None:
+    cyc = canned_cyclictest(t_base=500.0)  # nothing of it inside the run phase 100..103.5
+    f = evaluate(canned_run(), cyc=cyc)
+    assert f["cyclictest_p99_us"].value == 5000.0 and "launch to exit" in f["cyclictest_p99_us"].text
+
+
+def test_failed_run_meets_no_target() -> None:
+    rt = canned_run()
+    rt.rc = 1
+    rt.summary["exit"] = {"status": 1, "reason": "joint_3 died"}
+    ls = canned_run("lockstep", t0=200.0, phase_s=1.0, launch_before=1.0, after=0.5)
+    ls.summary["events"][-1]["text"] = "stop: joint_1 lost"
+    f = evaluate(rt, ls, cyc=canned_cyclictest())
+    for key in ("realtime_miss_rate", "realtime_latency_p50_us", "realtime_latency_p99_us",
+                "release_lateness_p99_us", "stack_cpu_fraction", "lockstep_rtf", "startup_s", "lockstep_wall_s"):
+        assert f[key].met is False, key
+    assert "joint_3 died" in f["realtime_miss_rate"].why
+    assert "joint_1 lost" in f["lockstep_rtf"].why
+
+
+def test_missing_cpu_figure_named() -> None:
+    rt = canned_run()
+    del rt.summary["bus_tap"]["cpu_run_s"]
+    f = evaluate(rt, cyc=canned_cyclictest())["stack_cpu_fraction"]
+    assert f.value is None and "bus_tap.cpu_run_s" in f.text
+
+
+def test_loaded_figures_have_no_target() -> None:
+    lo = canned_run()
+    lo.summary["deadline"]["miss_rate"] = 0.5
+    f = evaluate(canned_run(), lo=lo, cyc=canned_cyclictest())
+    for key in loop.LOADED_KEYS:
+        assert f[key].met is None and f[key].target.op is None, key
+    assert f["loaded_realtime_miss_rate"].value == 0.5
+    assert f["loaded_release_lateness_p99_us"].value == 90.0
+
+
+# --- per node ---------------------------------------------------------------------------------------
+
+
+def test_node_figures() -> None:
+    nodes = loop.node_figures(canned_run())
+    assert list(nodes) == ["supervisor", "dynamics", *(f"joint_{j}" for j in range(1, 7)), "plant", "bus_tap"]
+    j3 = nodes["joint_3"]
+    assert j3["lateness_us"] == {"p50": 130.0, "p99": 230.0} == j3["wake_lateness_us"]  # wake, not the 0 recorded
+    assert j3["recorded_lateness_us"] == {"p50": 0.0, "p99": 0.0} and "wake" in j3["lateness_is"]
+    assert nodes["supervisor"]["lateness_us"] == {"p50": 40.0, "p99": 90.0}
+    assert nodes["dynamics"]["cpu_per_cycle_us"] == pytest.approx(0.3 / 1750 * 1e6)
+    assert nodes["supervisor"]["sched"] == FIFO80
+    tap = nodes["bus_tap"]
+    assert tap["cpu_per_cycle_us"] == pytest.approx(0.5 / 1750 * 1e6)
+    assert tap["sched"] == {"policy": "SCHED_FIFO", "priority": 1}
+    assert set(tap["not_recorded"]) == {"wake_lateness_us", "exec_us", "lateness_us"}
+    assert loop.worst_joint_wake(nodes) == {"p50": 160.0, "p99": 260.0}
+
+
+# --- output -----------------------------------------------------------------------------------------
+
+
+def _printed(width: int, load: bool = True) -> str:
+    rt, ls = canned_run(), canned_run("lockstep", t0=200.0, phase_s=1.0)
+    lo = canned_run() if load else None
+    figs = loop.evaluate(rt, ls, lo, canned_cyclictest(), "ok", FIFO80, 2)
+    con = Console(file=io.StringIO(), width=width, color_system=None)
+    loop.print_results(con, "hil bench loop: CT3 on T1", figs, loop.node_figures(rt),
+                       {"realtime": rt, "lockstep": ls, "loaded": lo})
+    con.print(loop.machine_text({"cpu_model": "Intel(R) Xeon(R) Processor", "nproc": 2, "kernel": "6.1",
+                                 "python": "3.11.7", "loadavg_before": [7.1, 5.0, 2.2], "cpu_busy_before": 0.93,
+                                 "cpu_busy_sample_s": 1.0}))
+    return con.file.getvalue()  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("width", [80, 100])
+def test_tables_are_not_cut(width: int) -> None:
+    out = _printed(width)
+    assert "…" not in out
+    assert max(len(line) for line in out.splitlines()) <= width
+
+
+def test_printed_rows() -> None:
+    out = _printed(250)  # wide enough for no cell to wrap
+    for text in ("dynamics deadline misses", "torque latency p50", "torque latency p99",
+                 "supervisor release lateness p99", "cyclictest wake-up latency p99", "stack's CPU",
+                 "real-time factor", "start-up", "whole T1 run", "loaded: dynamics deadline misses",
+                 "joint controllers' wake lateness", "joint_1 (wake)", "bus_tap", "FIFO 80",
+                 "load average 7.10 5.00 2.20", "CPU busy 93%", "Intel(R) Xeon(R) Processor", "nproc 2"):
+        assert text in out, text
+    assert "<= 1% (aim 0.1%)" in out and ">= 3x (aim 6x)" in out and "<= 1.5 s" in out
+
+
+def test_json_entries() -> None:
+    rt, ls = canned_run(), canned_run("lockstep", t0=200.0, phase_s=1.0)
+    figs = loop.evaluate(rt, ls, canned_run(), canned_cyclictest(), "ok", FIFO80, 2)
+    doc = json.loads(json.dumps(loop.result_json(figs, {"nproc": 2}, loop.node_figures(rt), {})))
+    for key in [*loop.TARGETS, *loop.LOADED_KEYS]:
+        e = doc[key]
+        assert {"value", "target", "target_value", "met", "unit"} <= set(e), key
+        assert isinstance(e["target"], str) and isinstance(e["value"], float), key
+        assert e["met"] in (True, False, None), key
+    assert doc["release_lateness_p99_us"]["target_value"] == 120.0
+    assert doc["machine"] == {"nproc": 2} and "joint_1" in doc["nodes"]
+
+
+def test_machine_info_parts() -> None:
+    assert loop.cpu_model("processor\t: 0\nmodel name\t: Intel(R)  Xeon(R) Processor\n") == \
+        "Intel(R) Xeon(R) Processor"
+    m = loop.machine_info(busy_s=0.05)
+    assert m["nproc"] >= 1 and m["kernel"] and m["python"]
+    assert m["cpu_busy_before"] is None or 0.0 <= m["cpu_busy_before"] <= 1.0
+
+
+def test_bench_config_on_its_own_ports(tmp_path: Path) -> None:
+    cfg = loop.bench_config()
     assert (cfg.bus.ctrl.port, cfg.bus.wiring.port) == (47010, 47011)
     assert cfg.bus.ctrl.fd and cfg.bus.ctrl.hop_limit == 0
-    assert (cfg.run.mode, cfg.run.scheme, cfg.run.trajectory) == ("realtime", "CT3", "T1")
+    assert (cfg.run.scheme, cfg.run.trajectory) == ("CT3", "T1")  # configs/default.toml
+    from hil.config import load_config
+
+    back = load_config(loop.write_bench_config(tmp_path))
+    assert (back.bus.ctrl.port, back.bus.wiring.port) == (47010, 47011)
 
 
-def test_histogram_padded_to_its_size() -> None:
-    assert len(loop.parse_cyclictest(CANNED).hist) == loop.HIST_US
+def test_cpu_hog_is_killed_on_error() -> None:
+    procs: list[subprocess.Popen] = []
+    with pytest.raises(RuntimeError), loop.cpu_hog(2) as hogs:
+        procs = hogs
+        assert len(procs) == 2 and all(p.poll() is None for p in procs)
+        raise RuntimeError("a run failed")
+    assert all(p.returncode is not None for p in procs)
+    for p in procs:
+        with pytest.raises(ProcessLookupError):
+            os.kill(p.pid, 0)
 
 
-def test_wakeup_verdict_bounds() -> None:
-    # exact cyclictest p99
-    assert loop.wakeup_verdict(250.0, 100.0, False, 900.0)[1].startswith("yes")
-    assert loop.wakeup_verdict(350.0, 100.0, False, 900.0)[1].startswith("NO")
-    # p99 beyond cyclictest's histogram: [p99 lower bound, max] brackets it
-    assert loop.wakeup_verdict(5000.0, 2000.0, True, 9000.0)[1].startswith("yes")
-    assert loop.wakeup_verdict(30000.0, 2000.0, True, 9000.0)[1].startswith("NO")
-    assert loop.wakeup_verdict(10000.0, 2000.0, True, 9000.0)[1].startswith("n/a")
+# --- the real thing ---------------------------------------------------------------------------------
+
+
+@pytest.mark.stack
+def test_bench_loop_json(tmp_path: Path, private_netns: bool) -> None:
+    """`hil bench loop --json PATH` for real (about 25-35 s here): every figure present, none asserted."""
+    path = tmp_path / "bench.json"
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "loop", "--json", str(path)],
+                          capture_output=True, text=True, timeout=240, check=False)
+    assert done.returncode == 0, done.stdout + done.stderr
+    doc = json.loads(path.read_text())
+    cyclictest = doc["machine"].get("cyclictest") is not None
+    for key in loop.TARGETS:
+        e = doc[key]
+        assert {"value", "target", "target_value", "met", "unit"} <= set(e), key
+        assert e["met"] in (True, False, None), key
+        if key in ("cyclictest_p99_us",) and not cyclictest:
+            assert e["value"] is None
+            continue
+        assert isinstance(e["value"], (int, float)), (key, e, done.stdout)
+    if not cyclictest:
+        assert doc["release_lateness_p99_us"]["met"] is None
+    for m in ("cpu_model", "nproc", "kernel", "python", "loadavg_before", "cpu_busy_before"):
+        assert m in doc["machine"], m
+    assert set(doc["nodes"]) == {"supervisor", "dynamics", *(f"joint_{j}" for j in range(1, 7)), "plant", "bus_tap"}
+    for run in doc["runs"].values():
+        assert (Path(run) / "summary.json").exists()  # the run folders are kept
+    assert "…" not in done.stdout
