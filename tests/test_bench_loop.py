@@ -186,10 +186,23 @@ def test_failed_run_meets_no_target() -> None:
     ls.summary["events"][-1]["text"] = "stop: joint_1 lost"
     f = evaluate(rt, ls, cyc=canned_cyclictest())
     for key in ("realtime_miss_rate", "realtime_latency_p50_us", "realtime_latency_p99_us",
-                "release_lateness_p99_us", "stack_cpu_fraction", "lockstep_rtf", "startup_s", "lockstep_wall_s"):
+                "release_lateness_p99_us", "stack_cpu_fraction", "lockstep_rtf", "lockstep_wall_s"):
         assert f[key].met is False, key
     assert "joint_3 died" in f["realtime_miss_rate"].why
     assert "joint_1 lost" in f["lockstep_rtf"].why
+    assert f["startup_s"].met is True  # judged on its own: START came 1 s after the launch
+
+
+def test_run_that_never_stopped() -> None:
+    ls = canned_run("lockstep", t0=200.0, phase_s=1.0)
+    ls.rc, ls.error = 130, "hil run did not end in 45 s; stopped"
+    del ls.summary["events"][-1]
+    ls.summary["nodes"][0]["cycles"] = 78
+    f = evaluate(canned_run(), ls, cyc=canned_cyclictest())
+    assert f["lockstep_rtf"].value is None and f["lockstep_rtf"].met is False
+    assert "78 of 1750 cycles" in f["lockstep_rtf"].text and "45 s" in f["lockstep_rtf"].why
+    assert f["startup_s"].value == pytest.approx(1.2) and f["startup_s"].met is True
+    assert f["lockstep_wall_s"].met is False
 
 
 def test_missing_cpu_figure_named() -> None:

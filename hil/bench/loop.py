@@ -303,7 +303,8 @@ class StackRun:
             return self.error
         ex = self.summary.get("exit", {})
         if self.rc != 0:
-            return f"hil run exited {self.rc}: {ex.get('reason', 'no summary')}"
+            stopped = f"; the run stopped: {self.stop_reason}" if self.stop_reason not in (None, "done") else ""
+            return f"hil run exited {self.rc}: {ex.get('reason', 'no summary')}{stopped}"
         if self.stop_reason != "done":
             return f"the run stopped: {self.stop_reason or 'never started'}"
         if not self.summary.get("complete"):
@@ -612,8 +613,11 @@ def lockstep_figures(run: StackRun | None, rt: StackRun | None) -> list[Figure]:
     if phase and n:
         rtf = n * T / phase
         rtf_text = f"{rtf:.2f}x ({n * T:.3f} s simulated in {phase:.2f} s, {n} cycles)"
+    elif run.run_window[0] is not None:
+        done = run.node("supervisor").get("cycles")
+        rtf, rtf_text = None, f"no stop event: {done if done is not None else '?'} of {run.n_cycles} cycles done"
     else:
-        rtf, rtf_text = None, "no run phase"
+        rtf, rtf_text = None, "no run phase: the run never started"
     su = run.startup_s
     su_text = f"{su:.2f} s" if su is not None else "no START"
     if rt is not None and rt.startup_s is not None:
@@ -632,7 +636,9 @@ def lockstep_figures(run: StackRun | None, rt: StackRun | None) -> list[Figure]:
     return [
         figure("lockstep_rtf", "lockstep: real-time factor, run phase, bus tap logging", rtf, rtf_text,
                failed=failed),
-        figure("startup_s", "start-up: launch of hil run to START (lockstep)", su, su_text, failed=failed),
+        # Start-up is judged on its own: what the run did after START does not change it.
+        figure("startup_s", "start-up: launch of hil run to START (lockstep)", su, su_text,
+               failed=None if su is not None else failed),
         figure("lockstep_wall_s", "lockstep: the whole T1 run, launch of hil run to exit", whole, whole_text,
                failed=failed),
     ]
