@@ -219,6 +219,8 @@ def test_loaded_figures_have_no_target() -> None:
     for key in loop.LOADED_KEYS:
         assert f[key].met is None and f[key].target.op is None, key
     assert f["loaded_realtime_miss_rate"].value == 0.5
+    assert f["loaded_realtime_miss_rate"].to_json()["unit"] == "fraction of cycles"
+    assert f["loaded_release_lateness_p99_us"].to_json()["unit"] == "us"
     assert f["loaded_release_lateness_p99_us"].value == 90.0
 
 

@@ -45,7 +45,7 @@ from rich.console import Console
 from rich.table import Table
 
 BENCH_PORTS = {"ctrl": 47010, "wiring": 47011}
-RUN_TIMEOUT_S = 45.0  # one `hil run`, launch to exit, before the bench stops it (a healthy one: 5-15 s)
+RUN_TIMEOUT_S = 30.0  # one `hil run`, launch to exit, before the bench stops it (a healthy one: 5-15 s)
 STOP_GRACE_S = 15.0  # after SIGINT, for `hil run` to take its nodes down and write the record
 CYCLICTEST_MAX_S = 150.0  # cyclictest's own -D bound, in case the bench dies before stopping it
 BUSY_SAMPLE_S = 1.0
@@ -493,7 +493,7 @@ def realtime_figures(run: StackRun | None, cyc: CyclicResult | None, cyc_note: s
     loaded = bool(prefix)
 
     def tgt(key: str) -> Target:
-        return NO_TARGET if loaded else TARGETS[key]
+        return Target(None, None, NO_TARGET.text, TARGETS[key].unit) if loaded else TARGETS[key]
 
     label_pre = "loaded: " if loaded else "realtime: "
     failed = run.failure if run is not None else "not run"
@@ -518,7 +518,7 @@ def realtime_figures(run: StackRun | None, cyc: CyclicResult | None, cyc_note: s
         rel_text += f" ({sup['cycles']} releases, {_sched_text(sup.get('sched'))})"
     if loaded:
         figs.append(figure(f"{prefix}release_lateness_p99_us", f"{label_pre}supervisor release lateness p99",
-                           p99, rel_text, target=NO_TARGET, failed=failed))
+                           p99, rel_text, target=tgt("release_lateness_p99_us"), failed=failed))
         return figs
 
     # cyclictest over the same run phase, at the supervisor's scheduling.
