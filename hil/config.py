@@ -137,7 +137,11 @@ class TimingSection(_Strict):
     joint_compute_us: float = Field(30.0, ge=0.0, le=100_000.0)
     deadline_us: float = Field(1000.0, gt=0.0, le=100_000.0)
     heartbeat_cycles: int = Field(25, ge=1, le=10_000)
+    # A peer whose heartbeat is this old is lost: wall-clock time in realtime, run time (cycles)
+    # in lockstep, where a slow machine must not trip it.
     heartbeat_timeout_s: float = Field(2.0, gt=0.0, le=600.0)
+    # Lockstep: the run is stopped as stalled when no cycle completes for this long (wall clock).
+    stall_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
     start_timeout_s: float = Field(60.0, gt=0.0, le=600.0)
     gc_freeze: bool = True
     # Realtime: SCHED_FIFO at the process table's priorities. "auto" uses it where the OS permits it

@@ -99,6 +99,8 @@ class NodeBase:
     #: of the frames handled, the ones the shell only polls (a CAN mailbox without
     #: interrupt): they are read when another input or a timer wakes the node, never wake it.
     mailbox: frozenset[str] = frozenset()
+    #: the frames on whose arrival the mailboxes are read (None: every frame that wakes the node).
+    polls_on: frozenset[str] | None = None
 
     def __init__(self, name: str, n_cycles: int, codec: Codec) -> None:
         self.name = name

@@ -22,6 +22,7 @@ from hil.control.laws import commanded_acceleration, parse_scheme
 from hil.node import NEVER, Frame, NodeBase, unwrap16
 
 EMCY_NONE, EMCY_DEADLINE_MISS = 0, 1
+MAILBOX_RETRY_S = 0.0002
 
 
 class JointCtrl(NodeBase):
@@ -55,6 +56,7 @@ class JointCtrl(NodeBase):
         # and are read when SYNC wakes the controller. So does the encoder count in realtime (it is
         # needed only at SYNC); in lockstep the count wakes it, since it may come after SYNC.
         self.mailbox = frozenset({"SETPOINT" + sfx, *(("ENCODER" + sfx,) if self.realtime else ())})
+        self.polls_on = frozenset({"SYNC"})  # what waits there is needed at SYNC only
         self._State, self._Dac = codec.frame("JOINT_STATE" + sfx), codec.frame("DAC" + sfx)
         self.code_field = f"tau_code_{joint}"
         # Setpoints arrive a cycle ahead: keep a small ring indexed by cycle (Python floats: no
@@ -70,6 +72,7 @@ class JointCtrl(NodeBase):
         self.sync_time = 0.0
         self.cycle = -1  # cycle computed last
         self.waiting = False  # state sent, torque not yet applied
+        self.retry_due = NEVER  # lockstep: when to look for a late setpoint again
         self.deferred_sync: tuple[int, float] | None = None
         self.streak = 0  # consecutive cycles missed
         self.u = 0.0
@@ -122,13 +125,20 @@ class JointCtrl(NodeBase):
         return self._try_compute(now) + self.periodic_heartbeat(k)
 
     def cycle_timer(self) -> float:
-        """Realtime: the torque's deadline, while it is awaited."""
-        return self.sync_time + self.deadline_s if self.waiting and self.realtime else NEVER
+        """Realtime: the torque's deadline, while it is awaited. Lockstep: a look into the setpoint
+        mailbox again, while SYNC and the count are in but the setpoint is not (frames of two groups
+        are not ordered strictly: the kernel may deliver a setpoint after the next SYNC)."""
+        if self.realtime:
+            return self.sync_time + self.deadline_s if self.waiting else NEVER
+        return self.retry_due
 
     def on_cycle_timer(self, now: float) -> list[Frame]:
-        if self.waiting and self.realtime and now - self.sync_time >= self.deadline_s:
-            return self._apply_miss(self.cycle)
-        return []
+        if self.realtime:
+            if self.waiting and now - self.sync_time >= self.deadline_s:
+                return self._apply_miss(self.cycle)
+            return []
+        self.retry_due = NEVER  # the shell has just read the mailboxes
+        return self._try_compute(now)
 
     def boot(self) -> list[Frame]:
         # Ready only once an encoder reading has come in; the shell calls boot() again.
@@ -145,6 +155,7 @@ class JointCtrl(NodeBase):
             return []  # lockstep: wait for this cycle's encoder
         r = k & 3
         if self.sp_cycle[r] != k and not self.realtime:
+            self.retry_due = now + MAILBOX_RETRY_S
             return []
         t0 = time.perf_counter()
         fresh = self.enc_cycle == k

@@ -85,6 +85,8 @@ class Shell:
         self.ignored = 0
         self.unsendable = 0
         self.bus_of = {n: self.codec.bus_of(n) for n in self.codec.names()}
+        polls_on = self.node.polls_on
+        self.poll_ids = None if polls_on is None else frozenset(self.codec.frame_id(n) for n in polls_on)
         self.pending: list[tuple[float, list]] = []  # (due, frames) held back in realtime
         self.wall_offset = time.time() - time.monotonic()
         # From a frame's arrival to this process handling it (scheduling and queueing), in µs.
@@ -185,10 +187,12 @@ class Shell:
                 self._deliver(msg, handlers, time.monotonic(), woke=False)
 
     def _drain(self, fd: int) -> None:
-        if self.mailboxes:
-            self._poll_mailboxes()  # what waited there arrived before the frame that woke us
         bus, handlers = self.wake[fd]
+        polled = not self.mailboxes
         while (msg := bus.recv(0.0)) is not None:
+            if not polled and (self.poll_ids is None or msg.arbitration_id in self.poll_ids):
+                self._poll_mailboxes()  # what waited there arrived before the frame that woke us
+                polled = True
             self._deliver(msg, handlers, time.monotonic())
 
     def _flush_pending(self, now: float) -> None:

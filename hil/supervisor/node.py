@@ -40,6 +40,10 @@ class Supervisor(NodeBase):
         self.T = cfg.run.period_s
         self.seed = cfg.run.seed
         self.hb_timeout = cfg.timing.heartbeat_timeout_s
+        # Lockstep judges heartbeats in virtual time (cycles), so a slow machine cannot trip them;
+        # a separate, generous wall-clock watchdog catches a node that hangs the whole run.
+        self.hb_timeout_cycles = max(1, round(self.hb_timeout / self.T))
+        self.stall_timeout = cfg.timing.stall_timeout_s
         self.start_timeout = cfg.timing.start_timeout_s
         self.hb_every = cfg.timing.heartbeat_cycles
         # The release is the one timer that must be punctual: sleep to this much before it, then spin.
@@ -47,7 +51,9 @@ class Supervisor(NodeBase):
         self.peers = [p for p in nodes if p not in ("supervisor", "plant")]
         self.uses_dynamics = parse_scheme(cfg.run.scheme).uses_dynamics
         self.peer_state = {p: "UNKNOWN" for p in self.peers}
-        self.peer_seen: dict[str, float] = {}
+        self.peer_seen: dict[str, float] = {}  # wall time of the last heartbeat
+        self.peer_seen_cycle: dict[str, int] = {}  # the cycle it came in (lockstep)
+        self.t_progress = 0.0  # wall time of the last release (lockstep stall watchdog)
         self.stats_in: dict[str, dict[str, float]] = {}
         self.events: list[dict] = []
         self.failure: str | None = None
@@ -95,7 +101,7 @@ class Supervisor(NodeBase):
         """START, and the setpoints of cycle 0; cycle 0 itself is released at `now`."""
         self.state = "RUN"
         self.event(now, "run", f"start: {self.n_cycles} cycles")
-        self.t0 = now
+        self.t0 = self.t_progress = now
         self.watch_due = now + IDLE_S
         return [self._run_control("START"), *self._setpoints(0)]
 
@@ -191,11 +197,25 @@ class Supervisor(NodeBase):
                 out += self._release(k, now)
         if now >= self.watch_due:
             self.watch_due = now + IDLE_S
-            for p, seen in self.peer_seen.items():
-                if now - seen > self.hb_timeout:
-                    self.event(now, "fault", f"{p}: heartbeat lost for {now - seen:.2f} s")
-                    return out + self.stop(now, reason=f"{p} lost")
+            if self.realtime:
+                for p, seen in self.peer_seen.items():
+                    if now - seen > self.hb_timeout:
+                        self.event(now, "fault", f"{p}: heartbeat lost for {now - seen:.2f} s")
+                        return out + self.stop(now, reason=f"{p} lost")
+            elif now - self.t_progress > self.stall_timeout:
+                self.event(now, "fault", f"stalled: no cycle completed for {now - self.t_progress:.1f} s "
+                                         f"(timing.stall_timeout_s) at cycle {self.cycle}")
+                return out + self.stop(now, reason="stalled")
         return out
+
+    def _heartbeats_lost(self, now: float) -> list[Frame]:
+        """Lockstep, at each release: a peer whose last heartbeat is too many cycles old is lost."""
+        for p, seen in self.peer_seen_cycle.items():
+            if self.cycle - seen > self.hb_timeout_cycles:
+                self.event(now, "fault", f"{p}: heartbeat lost for {self.cycle - seen} cycles "
+                                         f"({(self.cycle - seen) * self.T:.2f} s of run time)")
+                return self.stop(now, reason=f"{p} lost")
+        return []
 
     # -- frames -----------------------------------------------------------------
     def on_state(self, f: Frame, now: float) -> list[Frame]:
@@ -208,10 +228,12 @@ class Supervisor(NodeBase):
         if not self.seen.all():
             return []
         self.timing.record(self.cycle, 0.0, 0.0)
+        self.t_progress = now
         if self.cycle + 1 >= self.n_cycles:
             self.cycle += 1
             return self.stop(now)
-        return self._release(self.cycle + 1, now)
+        lost = self._heartbeats_lost(now)
+        return lost or self._release(self.cycle + 1, now)
 
     def on_heartbeat(self, f: Frame, now: float) -> list[Frame]:
         peer = self.hb_names[f.NAME]
@@ -220,6 +242,7 @@ class Supervisor(NodeBase):
             self.event(now, "state", f"{peer}: {self.peer_state[peer]} -> {st}")
         self.peer_state[peer] = st
         self.peer_seen[peer] = now
+        self.peer_seen_cycle[peer] = max(self.cycle, 0)
         return []
 
     def on_stats(self, f: Frame, now: float) -> list[Frame]:
