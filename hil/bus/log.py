@@ -13,16 +13,22 @@ from pathlib import Path
 import can
 
 
-def open_log_writer(path: str | Path, channel: str = "can0") -> can.Listener:
+def open_log_writer(path: str | Path, channel: str = "can0", line_buffered: bool = True) -> can.Listener:
     """A listener writing every frame to ``path`` (truncated); ``channel`` labels frames without one.
 
+    Line-buffered by default: one write(2) per frame. With ``line_buffered=False`` the caller flushes
+    (``flush_log``) after each batch of frames it logs, one write(2) a batch.
     Call ``stop()`` on it (or use it as a context manager) to close the file.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    # buffering=1: line-buffered, i.e. one write(2) per frame.
-    file = path.open("w", buffering=1, encoding="ascii")
+    file = path.open("w", buffering=1 if line_buffered else 1 << 20, encoding="ascii")
     return can.CanutilsLogWriter(file, channel=channel)
+
+
+def flush_log(writer: can.Listener) -> None:
+    """Hand what a writer has buffered to the kernel (it then survives a crash of this process)."""
+    writer.file.flush()  # type: ignore[attr-defined]
 
 
 def read_log(path: str | Path) -> Iterator[can.Message]:

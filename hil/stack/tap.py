@@ -1,7 +1,8 @@
 """The bus tap: a CAN analyser on every bus, as its own low-priority process.
 
-It writes every frame to the candump logs DIR/ctrl.log and DIR/wiring.log line by
-line (so they survive a crash of anything, itself included), measures each bus's
+It writes every frame to the candump logs DIR/ctrl.log and DIR/wiring.log, flushed
+after every 5 ms poll (so they survive a crash of any node, and one of the tap itself
+loses at most its last poll), measures each bus's
 load in every 2 ms cycle, and tells the launcher when the supervisor's START went
 by. It is off the 2 ms path: no node waits for it, it runs at the lowest priority,
 and its sockets' 4 MiB buffers carry it over any stall.
@@ -19,7 +20,7 @@ import numpy as np
 
 from hil.bus.codec import default_codec
 from hil.bus.load import BusLoad
-from hil.bus.log import open_log_writer
+from hil.bus.log import flush_log, open_log_writer
 from hil.bus.open import open_bus
 from hil.bus.udp_loopback import accept_ids
 from hil.config import RunConfig
@@ -44,7 +45,9 @@ class BusTap:
                for b in BUSES}
         self.buses = {b: open_bus(getattr(cfg.bus, b), b, ids[b], rcvbuf=RCVBUF_BYTES) for b in BUSES}
         self.by_fd = {bus.fileno(): b for b, bus in self.buses.items()}
-        self.writers = {b: open_log_writer(out / f"{b}.log", channel=b) for b in BUSES}
+        # Flushed after every poll: a crash of any node loses nothing, one of the tap itself at most
+        # the last 5 ms, and a frame costs no write(2) of its own.
+        self.writers = {b: open_log_writer(out / f"{b}.log", channel=b, line_buffered=False) for b in BUSES}
         self.load = {b: BusLoad(getattr(cfg.bus, b).bitrate, getattr(cfg.bus, b).data_bitrate, cfg.run.period_s)
                      for b in BUSES}
         # Each bus's own first frame of a cycle closes the previous cycle; frames of two
@@ -77,6 +80,7 @@ class BusTap:
                 time.sleep(POLL_S)
                 for b in BUSES:
                     self._drain(b)
+                    flush_log(self.writers[b])
             for b in BUSES:  # what came in after the last look
                 self._drain(b)
         finally:
