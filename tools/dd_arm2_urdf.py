@@ -9,6 +9,11 @@ it. So URDF link i is the frame right after ``Rz(q_i + offset_i)``; DH frame i s
 (of the fixed ``tool0`` joint for i = 6). Link i's inertial frame is exactly DH frame i, so the
 JSON's inertia tensor can be written unchanged with ``rpy = (alpha_i, 0, 0)``.
 
+Each link also gets a ``<visual>`` shape, derived from the same data, so that a viewer (Rerun) draws the
+arm: a cylinder along the DH fixed part (``d`` along z, then ``a`` along x) and a motor housing on the
+joint axis, their radii scaled by the cube root of the link's mass. Visuals carry no inertia: Pinocchio
+and hil read only ``<inertial>``, so the dynamics are unchanged.
+
 Usage: ``python tools/dd_arm2_urdf.py [--json PATH] [--out PATH]``.
 """
 
@@ -35,6 +40,13 @@ EFFORT_PLACEHOLDER_NM = 1000.0
 VELOCITY_LIMIT_RAD_S = 10.0
 # No joint range is published; +-pi keeps every posture the JSON mentions (e.g. theta2 = 180 deg folded).
 POSITION_LIMIT_RAD = math.pi
+# Visual shapes only (no dynamics): segment radius = R0 + R1 * cbrt(m / m_max); motor housings are
+# MOTOR_R times that radius and MOTOR_L times it long, on the joint axis.
+SEGMENT_R0_M, SEGMENT_R1_M = 0.02, 0.05
+MOTOR_R, MOTOR_L = 1.5, 2.0
+BASE_RADIUS_M, BASE_HEIGHT_M = 0.2, 0.04
+COLORS = ("0.85 0.45 0.1 1", "0.55 0.6 0.68 1")  # link segments alternate; motors are dark
+MOTOR_COLOR = "0.2 0.22 0.26 1"
 
 
 def fmt(x: float) -> str:
@@ -60,6 +72,28 @@ def dh_fixed_part(a: float, d: float, alpha: float) -> tuple[np.ndarray, np.ndar
     return rot_x(alpha), np.array([a, 0.0, d])
 
 
+def _cylinder(xyz: Sequence[float], rpy: Sequence[float], radius: float, length: float, material: str) -> list[str]:
+    return [
+        "    <visual>",
+        f'      <origin xyz="{fmt_vec(xyz)}" rpy="{fmt_vec(rpy)}"/>',
+        f'      <geometry><cylinder radius="{fmt(radius)}" length="{fmt(length)}"/></geometry>',
+        f'      <material name="{material}"/>',
+        "    </visual>",
+    ]
+
+
+def link_visuals(i: int, a: float, d: float, mass: float, max_mass: float) -> list[str]:
+    """Link i's shapes in its URDF frame (z the joint axis): motor, then d along z, then a along x."""
+    r = round(SEGMENT_R0_M + SEGMENT_R1_M * (mass / max_mass) ** (1.0 / 3.0), 4)
+    out = _cylinder((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), round(MOTOR_R * r, 4), round(MOTOR_L * r, 4), "motor")
+    seg = f"link{i % 2}"
+    if d != 0.0:
+        out += _cylinder((0.0, 0.0, d / 2), (0.0, 0.0, 0.0), r, abs(d), seg)
+    if a != 0.0:
+        out += _cylinder((a / 2, 0.0, d), (0.0, math.pi / 2, 0.0), r, abs(a), seg)
+    return out
+
+
 def load_params(path: Path) -> dict[str, Any]:
     with path.open(encoding="utf-8") as f:
         params: dict[str, Any] = json.load(f)
@@ -80,8 +114,13 @@ def build_urdf(params: dict[str, Any], source_name: str = "dd_arm2_candidate.jso
         "<!-- Constructed parameter set: the real arm's parameters were never published. -->",
         f'<robot name="{ROBOT_NAME}">',
         # The root body carries no inertia: it is fixed to the world, so its mass would be ignored anyway.
-        '  <link name="base_link"/>',
+        *(f'  <material name="link{k}"><color rgba="{c}"/></material>' for k, c in enumerate(COLORS)),
+        f'  <material name="motor"><color rgba="{MOTOR_COLOR}"/></material>',
+        '  <link name="base_link">',
+        *_cylinder((0.0, 0.0, -BASE_HEIGHT_M / 2), (0.0, 0.0, 0.0), BASE_RADIUS_M, BASE_HEIGHT_M, "motor"),
+        "  </link>",
     ]
+    max_mass = max(float(m) for m in masses)
 
     # Fixed transform from the parent URDF link to joint i's frame: identity for joint 1 (DH frame 0 is
     # the base), then the previous joint's DH fixed part.
@@ -121,6 +160,7 @@ def build_urdf(params: dict[str, Any], source_name: str = "dd_arm2_candidate.jso
             f'      <inertia ixx="{fmt(I[0, 0])}" ixy="{fmt(I[0, 1])}" ixz="{fmt(I[0, 2])}"'
             f' iyy="{fmt(I[1, 1])}" iyz="{fmt(I[1, 2])}" izz="{fmt(I[2, 2])}"/>',
             "    </inertial>",
+            *link_visuals(i, a, d, float(masses[i]), max_mass),
             "  </link>",
         ]
         parent, parent_xyz, parent_alpha = name, xyz, alpha
