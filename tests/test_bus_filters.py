@@ -27,7 +27,6 @@ from hil.bus.udp_loopback import (
     LoopbackMulticastBus,
     accept_ids,
     accepted_ids,
-    igmp_max_memberships,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -134,9 +133,17 @@ def test_nothing_of_other_ids_reaches_the_socket() -> None:
         assert _drain(rx) == [0x20] and rx.stats.bad_datagrams == rx.stats.echoes_dropped == 0
 
 
+@pytest.fixture
+def twenty_per_socket(monkeypatch: pytest.MonkeyPatch) -> int:
+    """The kernel's default of 20 groups a socket (the private namespace raises it to 256), so that
+    a bus needs several sockets and their merge is what is tested."""
+    monkeypatch.setattr(udp_loopback, "igmp_max_memberships", lambda: 20)
+    return 20
+
+
 @pytest.mark.usefixtures("private_netns")
-def test_many_ids_use_several_sockets_behind_one_fd() -> None:
-    port, limit = 45103, igmp_max_memberships()
+def test_many_ids_use_several_sockets_behind_one_fd(twenty_per_socket: int) -> None:
+    port, limit = 45103, twenty_per_socket
     ids = list(range(0x200, 0x200 + 45))
     with _bus(port, ids) as rx, _bus(port, [0x7FF]) as tx:
         assert rx.accepted == set(ids)
@@ -180,7 +187,7 @@ def test_accept_all_and_accept_none() -> None:
 
 
 @pytest.mark.usefixtures("private_netns")
-def test_set_filters_rejoins() -> None:
+def test_set_filters_rejoins(twenty_per_socket: int) -> None:
     port = 45106
     with _bus(port, [0x20, 0x21]) as rx, _bus(port, ACCEPT_NONE) as tx:
         fd, kept = rx.fileno(), rx.rx_sockets[0]

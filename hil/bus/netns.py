@@ -87,8 +87,24 @@ def _route_ioctl() -> None:
                 raise OSError(err, f"SIOCADDRT {MULTICAST_NET}/4 dev lo: {os.strerror(err)}")
 
 
+IGMP_MAX_MEMBERSHIPS = 256
+_MEMBERSHIPS = "/proc/sys/net/ipv4/igmp_max_memberships"
+
+
+def raise_memberships() -> None:
+    """Let one socket join up to 256 groups in this namespace (the default is 20), so that every bus
+    object of the stack needs one socket: the bus tap's 54 ids and the supervisor's 30 then keep
+    the kernel's arrival order without merging sockets. Best effort: only the namespace's root may."""
+    try:
+        with open(_MEMBERSHIPS, "w") as fh:
+            fh.write(str(IGMP_MAX_MEMBERSHIPS))
+    except OSError as exc:
+        log.debug("%s not raised: %s", _MEMBERSHIPS, exc)
+
+
 def setup_loopback() -> None:
     """Bring lo up and route multicast to it in the current namespace (iproute2 if present, else ioctls)."""
+    raise_memberships()
     ip = shutil.which("ip")
     if ip is None:
         _lo_up_ioctl()

@@ -29,11 +29,13 @@ import select
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import can
 import numpy as np
 
+from hil.bus import fastpath
 from hil.bus.codec import Codec, FrameError, default_codec
 from hil.bus.open import open_bus
 from hil.bus.udp_loopback import ACCEPT_NONE, accept_ids
@@ -48,6 +50,8 @@ JOINT_BUSES = ("ctrl", "wiring")
 # Frames sent on every bus the node is on (the run commands reach the plant too).
 ALL_BUSES = frozenset({"RUN_CONTROL"})
 MAX_WAIT_S = 0.5  # the longest the loop sleeps without looking at its timers
+Reader = Callable[[], fastpath.Received]
+Writer = Callable[[int, bytes, bool, bool], None]
 WAKE_RING = 1 << 16
 
 
@@ -79,8 +83,12 @@ class Shell:
         self.sched = sched or {"policy": "SCHED_OTHER"}
         self.realtime = cfg.run.mode == "realtime"
         self.buses: dict[str, can.BusABC] = {}
-        self.wake: dict[int, tuple[can.BusABC, dict[int, Handler]]] = {}  # fd -> (bus, id -> handler)
-        self.mailboxes: list[tuple[can.BusABC, dict[int, Handler]]] = []
+        self.wake: dict[int, tuple[Reader, dict[int, Handler]]] = {}  # fd -> (reader, id -> handler)
+        self.mailboxes: list[tuple[Reader, dict[int, Handler]]] = []
+        self.mailbox_buses: list[can.BusABC] = []
+        self.writers: dict[str, Writer] = {}
+        self.ports: dict[str, fastpath.Port] = {}
+        self.tx: dict[type, tuple[int, bool, bool, list[Writer]]] = {}  # frame class -> how it is sent
         self.bad_frames = 0
         self.ignored = 0
         self.unsendable = 0
@@ -116,24 +124,53 @@ class Shell:
             wake = routes(node.inputs - mailbox)
             bus = open_bus(settings, b, accept_ids(wake) if wake else ACCEPT_NONE)
             self.buses[b] = bus
+            recv, self.writers[b] = self._io(b, bus)
             if wake:
-                self.wake[bus.fileno()] = (bus, wake)
+                self.wake[bus.fileno()] = (recv, wake)
             box = routes(mailbox)
             if box:
-                self.mailboxes.append((open_bus(settings, f"{b}-mailbox", accept_ids(box)), box))
+                mbus = open_bus(settings, f"{b}-mailbox", accept_ids(box))
+                self.mailbox_buses.append(mbus)
+                self.mailboxes.append((self._io(f"{b}-mailbox", mbus)[0], box))
+
+    def _io(self, name: str, bus: can.BusABC) -> tuple[Reader, Writer]:
+        """How the loop reads and writes one bus: its socket directly where it carries SocketCAN's
+        layout (`hil.bus.fastpath`), else python-can's own recv and send."""
+        p = fastpath.port(bus)
+        if p is not None:
+            self.ports[name] = p
+            return p.recv, p.send
+
+        def recv() -> fastpath.Received:
+            while (msg := bus.recv(0.0)) is not None:
+                if not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
+                    return msg.arbitration_id, bytes(msg.data), msg.timestamp
+            return None
+
+        def send(can_id: int, data: bytes, fd: bool, brs: bool) -> None:
+            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd,
+                                 bitrate_switch=brs, check=False))
+        return recv, send
 
     def close(self) -> None:
-        for bus in [*self.buses.values(), *(b for b, _ in self.mailboxes)]:
+        for bus in [*self.buses.values(), *self.mailbox_buses]:
             try:
                 bus.shutdown()
             except Exception:
                 pass
 
+    def _route(self, cls: type) -> tuple[int, bool, bool, list[Writer]]:
+        info = self.codec.info(cls.NAME)
+        writers = list(self.writers.values()) if cls.NAME in ALL_BUSES else (
+            [self.writers[info.bus]] if info.bus in self.writers else [])
+        r = self.tx[cls] = (info.frame_id, info.is_fd, info.bitrate_switch, writers)
+        return r
+
     def send(self, frames: list[Frame]) -> None:
-        codec = self.codec
+        codec, tx = self.codec, self.tx
         for f in frames:
             try:
-                msg = codec.message(f)
+                data = codec.pack(f)
             except FrameError as exc:
                 # A value outside its DBC range (an arm gone unstable) is not sent, as a
                 # real node's range check would refuse it; it is counted and reported once.
@@ -141,33 +178,29 @@ class Shell:
                 if self.unsendable == 1:
                     print(f"hil node {self.role}: not sent: {exc}", file=sys.stderr)
                 continue
-            if f.NAME in ALL_BUSES:
-                for bus in self.buses.values():
-                    bus.send(msg)
-            else:
-                bus = self.buses.get(f.BUS)
-                if bus is not None:
-                    bus.send(msg)
+            can_id, fd, brs, writers = tx.get(type(f)) or self._route(type(f))
+            for w in writers:
+                w(can_id, data, fd, brs)
 
-    def _arrival(self, msg: can.Message, now: float) -> float:
-        """When the frame reached this node's socket, on the monotonic clock: the kernel's
-        receive timestamp (like a CAN controller's hardware timestamp), so deadlines are
-        judged on arrival, not on when this process got the CPU to look."""
-        t = msg.timestamp - self.wall_offset
-        return t if now - 1.0 < t <= now else now
-
-    def _deliver(self, msg: can.Message, handlers: dict[int, Handler], now: float, woke: bool = True) -> None:
-        handler = handlers.get(msg.arbitration_id)
+    def _deliver(self, rx: tuple[int, bytes, float], handlers: dict[int, Handler], now: float,
+                 woke: bool = True) -> None:
+        can_id, data, stamp = rx
+        handler = handlers.get(can_id)
         if handler is None:
             self.ignored += 1  # single filtering mode: every node sees every frame
             return
         try:
-            f = self.codec.unpack(msg.arbitration_id, msg.data)
+            f = self.codec.unpack(can_id, data)
         except FrameError:
             self.bad_frames += 1
             self.node.timing.bad_frames += 1
             return
-        arrival = self._arrival(msg, now)
+        # When the frame reached this node's socket, on the monotonic clock: the kernel's receive
+        # timestamp (like a CAN controller's hardware timestamp), so deadlines are judged on
+        # arrival, not on when this process got the CPU to look.
+        arrival = stamp - self.wall_offset
+        if not now - 1.0 < arrival <= now:
+            arrival = now
         if woke and self.in_run:
             self.wakes_us[self.n_wakes % WAKE_RING] = (now - arrival) * 1e6
             self.n_wakes += 1
@@ -182,18 +215,18 @@ class Shell:
             self.send(out)
 
     def _poll_mailboxes(self) -> None:
-        for bus, handlers in self.mailboxes:
-            while (msg := bus.recv(0.0)) is not None:
-                self._deliver(msg, handlers, time.monotonic(), woke=False)
+        for recv, handlers in self.mailboxes:
+            while (rx := recv()) is not None:
+                self._deliver(rx, handlers, time.monotonic(), woke=False)
 
     def _drain(self, fd: int) -> None:
-        bus, handlers = self.wake[fd]
+        recv, handlers = self.wake[fd]
         polled = not self.mailboxes
-        while (msg := bus.recv(0.0)) is not None:
-            if not polled and (self.poll_ids is None or msg.arbitration_id in self.poll_ids):
+        while (rx := recv()) is not None:
+            if not polled and (self.poll_ids is None or rx[0] in self.poll_ids):
                 self._poll_mailboxes()  # what waited there arrived before the frame that woke us
                 polled = True
-            self._deliver(msg, handlers, time.monotonic())
+            self._deliver(rx, handlers, time.monotonic())
 
     def _flush_pending(self, now: float) -> None:
         """Send the held frames that are due. No spinning: a modeled compute time is kept to
@@ -287,8 +320,14 @@ class Shell:
         bus_stats = {}
         for b, bus in self.buses.items():
             st = getattr(bus, "stats", None)
-            if st is not None:
-                bus_stats[b] = {k: getattr(st, k) for k in st.__dataclass_fields__}
+            rec = {k: getattr(st, k) for k in st.__dataclass_fields__} if st is not None else {}
+            p = self.ports.get(b)
+            if p is not None:  # frames that went by the fast path, beside the bus's own counts
+                rec.update(fast_path=True, fast_sent=p.sent, fast_received=p.received, fast_dropped=p.dropped)
+            bus_stats[b] = rec
+        for name, p in self.ports.items():
+            if name.endswith("-mailbox"):
+                bus_stats[name] = {"fast_path": True, "fast_received": p.received, "fast_dropped": p.dropped}
         stats["bus"] = bus_stats
         stats["wake_lateness_us"] = percentiles(self.wakes_us)
         ru = resource.getrusage(resource.RUSAGE_SELF)
