@@ -117,6 +117,8 @@ class NodeBase:
         # Set by a handler: a realtime shell holds the frames it returned this long after the
         # frame's arrival (a modeled compute time); lockstep and the engine ignore it.
         self.send_delay_s = 0.0
+        # When the frame being handled was taken up (the shell's clock; the engine leaves it at 0).
+        self.handled_at = 0.0
         # Before a timer the shell sleeps to this much ahead, then spins (a punctual timer).
         self.spin_s = 0.0
         self.hb_every = 25

@@ -127,7 +127,9 @@ class Dynamics(NodeBase):
                     c = max(0.0, c + self.rng.normal(0.0, self.jitter_us))
                 c = max(c, exec_us)
                 self.send_delay_s = c * 1e-6
-            t_done = (now - self.sync_time) * 1e6 + c
+            # From SYNC's arrival to the torques going out: the wait for the CPU after the last joint
+            # state came in (`handled_at`, set by the shell) counts, as it would on the real bus.
+            t_done = (max(self.handled_at, now) - self.sync_time) * 1e6 + c
         else:
             c = exec_us if self.measured else self.compute_us
             if self.jitter_us > 0:

@@ -205,6 +205,7 @@ class Shell:
             self.wakes_us[self.n_wakes % WAKE_RING] = (now - arrival) * 1e6
             self.n_wakes += 1
         node = self.node
+        node.handled_at = now
         out = handler(f, arrival)
         if node.send_delay_s > 0.0:
             delay, node.send_delay_s = node.send_delay_s, 0.0
