@@ -152,10 +152,29 @@ class TimingSection(_Strict):
     spin_us: float = Field(0.0, ge=0.0, le=2000.0)
 
 
-class BusSection(_Strict):
-    ctrl: BusSettings = BusSettings(port=43110, fd=True, channel="vcan0")
+BUS_DEFAULTS: dict[str, dict[str, object]] = {
+    "ctrl": {"port": 43110, "fd": True, "channel": "vcan0"},
     # FD only for the plant's 48-byte STATS frame and RUN_CONTROL; the DAC and encoder frames are classic.
-    wiring: BusSettings = BusSettings(port=43111, fd=True, channel="vcan1")
+    "wiring": {"port": 43111, "fd": True, "channel": "vcan1"},
+}
+
+
+class BusSection(_Strict):
+    ctrl: BusSettings = BusSettings(**BUS_DEFAULTS["ctrl"])  # type: ignore[arg-type]
+    wiring: BusSettings = BusSettings(**BUS_DEFAULTS["wiring"])  # type: ignore[arg-type]
+
+    @model_validator(mode="before")
+    @classmethod
+    def _partial(cls, raw: object) -> object:
+        """A `[bus.ctrl]` table that sets only some keys keeps the defaults of the others."""
+        if not isinstance(raw, dict):
+            return raw
+        out = dict(raw)
+        for name, defaults in BUS_DEFAULTS.items():
+            given = out.get(name)
+            if isinstance(given, dict):
+                out[name] = {**defaults, **given}
+        return out
 
 
 class SimSection(_Strict):
@@ -263,6 +282,8 @@ def load_config(path: str | Path | None = None) -> RunConfig:
         raise ConfigError(str(path), f"cannot read: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), f"not valid TOML: {exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(str(path), f"not UTF-8 text (byte {exc.start}); a TOML file must be UTF-8") from exc
     if "base_dir" in raw:
         raise ConfigError("base_dir", "unknown key")
     raw["base_dir"] = str(path.resolve().parent)
