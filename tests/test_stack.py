@@ -455,3 +455,15 @@ def test_bad_config_exits_2_naming_the_key(stack_runner, tmp_path: Path, toml: s
     assert len(lines) == 1 and key in lines[0], done.stderr
     assert not out.exists()  # nothing started: the launcher makes the run folder first
     assert_no_orphans(out)
+
+
+def test_encoder_noise_keeps_lockstep_equal_to_the_reference(stack_runner, tmp_path: Path) -> None:
+    # The noise is a function of (seed, cycle, joint), not of how often the plant published its
+    # encoders while it waited for START (the stack and the reference do that a different number of times).
+    out = tmp_path / "noise"
+    rc, _ = stack_runner({**STEP, "trajectory.step_duration_s": 0.2, "plant.encoder_noise_counts": 2.0,
+                          "run.seed": 5}, out)
+    assert rc == 0, _diag(out)
+    got = assert_equals_reference(out)
+    q = got["enc_true"][:20, 1]  # joint 2 is held at 0 (locked): its counts are the noise alone
+    assert len(set(q.tolist())) > 2

@@ -8,6 +8,7 @@ from hil.arm.drive import dac_torque, encoder_count
 from hil.arm.model import ArmModel
 from hil.config import PlantSection
 from hil.plant import physics
+from hil.plant.noise import gaussian
 
 
 def true_arm(nominal: ArmModel, cfg: PlantSection) -> ArmModel:
@@ -53,7 +54,7 @@ class Plant:
         self.ws = self.arm.workspace()
         self.S = np.zeros((6, 5 * n))
         self.tau_cmd = np.zeros(n)
-        self.rng = np.random.default_rng(seed)
+        self.seed = seed
         # Python numbers: the per-frame conversions must not make numpy scalars.
         self._fs = [float(x) for x in nominal.dac_full_scale]
         self._bits = [int(x) for x in nominal.dac_bits]
@@ -91,8 +92,9 @@ class Plant:
             self.cfg.amp_time_constant_s, self.period, self.cfg.substeps, self.S,
         )
 
-    def encoder(self, j: int) -> float:
+    def encoder(self, j: int, cycle: int = 0) -> float:
+        """Joint j's count as published for `cycle`; its noise is a function of (seed, cycle, joint)."""
         q = float(self.x[j])
         if self.cfg.encoder_noise_counts > 0:
-            q += self.rng.normal(0.0, self.cfg.encoder_noise_counts) * 2 * np.pi / self._cpr[j]
+            q += gaussian(self.seed, cycle, j) * self.cfg.encoder_noise_counts * 2 * np.pi / self._cpr[j]
         return encoder_count(q, self._cpr[j], self.cfg.encoder_quantization)

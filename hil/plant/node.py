@@ -46,7 +46,7 @@ class PlantNode(NodeBase):
     def _encoders(self, k: int) -> list[Frame]:
         out: list[Frame] = []
         for j in range(self.n):
-            c = self.plant.encoder(j)
+            c = self.plant.encoder(j, k)
             if k <= self.n_cycles:
                 self.tr["enc_true"][k, j] = c
             out.append(self._Encoder[j](cycle=k & 0xFFFF, count=c))
