@@ -144,8 +144,8 @@ class TimingSection(_Strict):
     stall_timeout_s: float = Field(60.0, gt=0.0, le=3600.0)
     start_timeout_s: float = Field(60.0, gt=0.0, le=600.0)
     gc_freeze: bool = True
-    # Realtime: SCHED_FIFO at the process table's priorities. "auto" uses it where the OS permits it
-    # (root, or CAP_SYS_NICE) and says in the summary which it got; lockstep always runs SCHED_OTHER.
+    # SCHED_FIFO at the process table's priorities. "auto" (and true) use it where the OS permits it
+    # (root, or CAP_SYS_NICE), the summary says which each process got; false: SCHED_OTHER.
     sched_fifo: bool | Literal["auto"] = "auto"
     # Realtime: the supervisor sleeps to this long before a release, then spins to it. Under
     # SCHED_FIFO the sleep alone is punctual; under SCHED_OTHER 300 us helps (measured-here.md).

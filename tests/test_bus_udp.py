@@ -165,7 +165,9 @@ def test_socket_options_confine_to_loopback() -> None:
 
 def test_socket_options_confine_to_loopback_groups() -> None:
     port = 45014
-    with _bus(port, "groups", (0x20, 0x101)) as bus:
+    # Groups of a bus of its own (239.201.x.y): the stack tests running beside this one in the same
+    # namespace join the default bus's groups, and /proc/net/igmp lists groups, not ports.
+    with _bus(port, "groups", (0x20, 0x101), channel="239.201.0.1") as bus:
         tx, (rx,) = bus._tx, bus.rx_sockets
         assert tx is not None
         _assert_tx_confined(tx)
@@ -175,8 +177,8 @@ def test_socket_options_confine_to_loopback_groups() -> None:
         assert rx.getsockopt(socket.IPPROTO_IP, _IP_MULTICAST_ALL) == 0
         assert rx.getsockopt(socket.SOL_SOCKET, _SO_BINDTODEVICE, 16).rstrip(b"\0") == b"lo"
         _assert_rcvbuf(bus, rx)
-        assert _igmp_devices("239.74.0.32") == _igmp_devices("239.74.1.1") == ["lo"]
-        assert _igmp_devices("239.74.0.48") == []
+        assert _igmp_devices("239.201.0.32") == _igmp_devices("239.201.1.1") == ["lo"]
+        assert _igmp_devices("239.201.0.48") == []
 
 
 def _igmp_devices(group: str) -> list[str]:

@@ -1,10 +1,13 @@
 """Scheduling of one stack process, from its row of the process table.
 
-Realtime runs SCHED_FIFO by default where the OS permits it (`timing.sched_fifo =
+Every run uses SCHED_FIFO by default where the OS permits it (`timing.sched_fifo =
 "auto"`): as root, or with CAP_SYS_NICE. Where it is refused the process stays
-SCHED_OTHER and says so; the summary's node table shows what each got. Lockstep
-needs no realtime scheduling (its results do not depend on speed) and runs
-SCHED_OTHER unless `timing.sched_fifo = true` asks for FIFO there too.
+SCHED_OTHER and says so; the summary's `scheduling` shows what each got. Realtime
+needs it to hold its deadlines. Lockstep's results do not depend on speed, but its
+speed does: with the receivers below their senders each node reads a cycle's frames
+in fewer wake-ups, and other load on the machine cannot stall it (measured here:
+2.1x real time steadily against 0.6-1.9x under SCHED_OTHER beside other jobs).
+`timing.sched_fifo = false` keeps everything SCHED_OTHER.
 """
 
 from __future__ import annotations
@@ -16,10 +19,7 @@ from hil.stack.processes import Process
 
 
 def wants_fifo(cfg: RunConfig, proc: Process) -> bool:
-    mode = cfg.timing.sched_fifo
-    if proc.priority <= 0 or mode is False:
-        return False
-    return mode is True or cfg.run.mode == "realtime"
+    return proc.priority > 0 and cfg.timing.sched_fifo is not False
 
 
 def apply_scheduling(cfg: RunConfig, proc: Process) -> dict:
