@@ -44,6 +44,28 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     _write_json(out / "summary.json", summary)
     print_summary(summary, title=f"hil simulate: {summary['scheme']} on {summary['trajectory']} (one process)")
     print(f"wrote {out / 'summary.json'} and {out / trace.TRACES_FILE}")
+    return _simulate_rerun(args, cfg, tr, out)
+
+
+def _simulate_rerun(args: argparse.Namespace, cfg: RunConfig, tr: object, out: Path) -> int:
+    """`hil simulate --rerun MODE`: the reference run as a recording, DIR/run.rrd (see hil.viz.session)."""
+    from hil.viz import session
+
+    mode, url = session.parse_mode(args.rerun)
+    if mode == "off":
+        return 0
+    viewer = session.Viewer.start(mode, url, out)
+    plan = session.new_plan(mode, viewer.url)
+    plan.web_url = viewer.web_url
+    try:
+        from hil.viz.final import record_simulation
+
+        info = record_simulation(cfg, tr, out, plan)
+        print(f"wrote {info['file']}; open it with: {session.open_command(out)}")
+        if mode == "serve":
+            session.wait_for_interrupt(f"web viewer: {viewer.web_url} (Ctrl-C to stop)")
+    finally:
+        viewer.stop()
     return 0
 
 
@@ -51,7 +73,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from hil.stack.launcher import run_stack
 
     cfg = _config(args)
-    return run_stack(cfg, Path(args.out), config_path=args.config)
+    return run_stack(cfg, Path(args.out), config_path=args.config, rerun=args.rerun)
 
 
 def cmd_node(args: argparse.Namespace) -> int:
@@ -68,7 +90,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return bench_dynamics()
     from hil.bench.loop import main as bench_loop
 
-    return bench_loop(json_path=args.json, load=args.load)
+    return bench_loop(json_path=args.json, load=args.load, rerun=args.rerun)
 
 
 def parser() -> argparse.ArgumentParser:
@@ -79,6 +101,10 @@ def parser() -> argparse.ArgumentParser:
         sp.add_argument("config", nargs="?", default=None, help="run config (TOML); default configs/default.toml")
         sp.add_argument("--scheme", choices=SCHEMES, help="control scheme, overrides run.scheme")
         sp.add_argument("--trajectory", choices=TRAJECTORIES, help="trajectory, overrides run.trajectory")
+        sp.add_argument("--rerun", nargs="+", metavar="MODE", default=None,
+                        help="Rerun: spawn (desktop viewer; the default with a display), serve (web viewer on "
+                             "127.0.0.1, up until Ctrl-C), connect [URL], save (DIR/run.rrd only; the default "
+                             "without a display), off")
 
     s = sub.add_parser("simulate", help="one-process reference simulation")
     common(s)
@@ -101,6 +127,8 @@ def parser() -> argparse.ArgumentParser:
     b.add_argument("what", choices=("dynamics", "loop"))
     b.add_argument("--json", metavar="PATH", default=None, help="loop: write every figure, target and verdict "
                    "as JSON to PATH")
+    b.add_argument("--rerun", action="store_true", help="loop: the realtime and lockstep runs again with the Rerun "
+                   "recording on (hil run --rerun save), each figure against its run with Rerun off (rerun_ keys)")
     b.add_argument("--load", action="store_true", help="loop: one more realtime run beside a CPU hog (one busy "
                    "loop per CPU), to show how the scheduling degrades")
     b.set_defaults(fn=cmd_bench)

@@ -101,11 +101,15 @@ class StackRunner:
 
     @staticmethod
     def args(config: Path, out: Path, mode: str | None = None, scheme: str | None = None,
-             trajectory: str | None = None) -> list[str]:
+             trajectory: str | None = None, rerun: str | None = "off") -> list[str]:
+        """`hil run` arguments. Rerun is off unless asked for (`rerun="save"`, ...): the stack tests test
+        the stack, tests/test_rerun*.py the recording, and a recording costs each run a second."""
         a = ["run", str(config), "--out", str(out)]
         for flag, v in (("--mode", mode), ("--scheme", scheme), ("--trajectory", trajectory)):
             if v is not None:
                 a += [flag, v]
+        if rerun is not None:
+            a += ["--rerun", *rerun.split()]
         return a
 
     def popen(self, args: list[str], **kw: object) -> subprocess.Popen:
@@ -124,10 +128,10 @@ class StackRunner:
         return subprocess.CompletedProcess(proc.args, proc.returncode, stdout, stderr)
 
     def __call__(self, cfg_overrides: dict, out: Path, mode: str | None = None, scheme: str | None = None,
-                 trajectory: str | None = None) -> tuple[int, dict | None]:
+                 trajectory: str | None = None, rerun: str | None = "off") -> tuple[int, dict | None]:
         """Run the stack to the end: (exit status of `hil run`, DIR/summary.json or None)."""
         config = self.config(cfg_overrides, out)
-        done = self.cli(self.args(config, out, mode, scheme, trajectory))
+        done = self.cli(self.args(config, out, mode, scheme, trajectory, rerun))
         (out.parent / f"{out.name}.stdout.txt").write_text(done.stdout + done.stderr)
         summary_path = out / "summary.json"
         summary = json.loads(summary_path.read_text()) if summary_path.exists() else None
@@ -149,3 +153,11 @@ def stack_runner(private_netns: bool) -> StackRunner:
     nodes it spawns inherit it.
     """
     return StackRunner(private_netns)
+
+
+def skip_or_fail(reason: str) -> None:
+    """Skip with a clear reason where a test truly cannot run here; under CI=true that is a failure,
+    since CI's machine is set up (scripts/setup --test) to run everything."""
+    if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+        pytest.fail(f"cannot run under CI: {reason}", pytrace=False)
+    pytest.skip(reason)

@@ -75,6 +75,10 @@ def _child(proc: Process, cfg: RunConfig, out: Path, started: object, ready: obj
         tap.sched = sched
         ready.set()  # type: ignore[attr-defined]
         rc = tap.run(started)
+    elif proc.kind == "monitor":
+        from hil.stack.monitor import run_monitor
+
+        rc = run_monitor(cfg, out, ready)  # the recording's ids are in DIR/rerun/recording.json
     else:
         from hil.stack.shell import run_node
 
@@ -103,6 +107,7 @@ class Stack:
         self.procs: dict[str, multiprocessing.process.BaseProcess] = {}
         self.started = self.ctx.Event()
         self.t_start: float | None = None
+        self.skip: set[str] = set()  # rows of the process table not started (the monitor when not recording)
 
     def start(self) -> None:
         dump_config(self.cfg, self.out / "config.json")
@@ -110,12 +115,14 @@ class Stack:
         sys.stdout.flush()
         sys.stderr.flush()
         for p in PROCESSES:
+            if p.name in self.skip:
+                continue
             ready = self.ctx.Event()
             child = self.ctx.Process(target=_child, name=p.name, args=(p, self.cfg, self.out, self.started, ready),
                                      daemon=False)
             child.start()
             self.procs[p.name] = child
-            if p.kind == "tap":
+            if p.kind != "node":  # the tap and the monitor listen before any node sends
                 t_give_up = time.monotonic() + TAP_READY_S
                 while not ready.wait(0.01):
                     if child.exitcode is not None or time.monotonic() > t_give_up:
@@ -130,7 +137,7 @@ class Stack:
                 self.t_start = time.monotonic()
             for name, proc in self.procs.items():
                 rc = proc.exitcode
-                if rc is None:
+                if rc is None or name == "monitor":  # the Rerun monitor never takes the run down
                     continue
                 if name == "supervisor":
                     if rc == 0:
@@ -216,7 +223,7 @@ def _cpu_self() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None) -> int:
+def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: list[str] | None = None) -> int:
     from hil.report import print_summary
     from hil.sim.build import load_run
 
@@ -230,12 +237,15 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None) -> int:
         (out / stale).unlink(missing_ok=True)
     for f in (out / "nodes").glob("*") if (out / "nodes").exists() else ():
         f.unlink()
+    viz = _Rerun.start(rerun, out)  # --rerun: the viewer, and one recording id for every writer
     _warm(cfg)
     # Ctrl-C and SIGTERM both take the stack down in order (even where SIGINT came in ignored,
     # as it does for a background job of a non-interactive shell).
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     stack = Stack(cfg, out, con)
+    if viz.plan is None:
+        stack.skip.add("monitor")
     con.print(f"hil run: {cfg.run.scheme} on {cfg.run.trajectory}, {cfg.run.mode}, "
               f"{len(PROCESSES)} processes -> {out}")
     cpu0 = _cpu_self()
@@ -263,6 +273,8 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None) -> int:
     summary["startup_s"] = None if stack.t_start is None else stack.t_start - t0
     summary["launcher"] = {"cpu_s": _cpu_self() - cpu0, "run_s": None if stack.t_start is None
                            else t_end - stack.t_start}
+    if viz.plan is not None:
+        summary["rerun"] = viz.finish(cfg, out, summary)
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2, default=float) + "\n")
     tmp.replace(out / "summary.json")
@@ -271,4 +283,60 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None) -> int:
                                      f"{len(PROCESSES)} processes)", console=con)
     con.print(f"{why}; wall {summary['wall_s']:.1f} s; wrote {out}/summary.json, {trace.TRACES_FILE}, ctrl.log, "
               "wiring.log")
+    viz.report(con, out, summary.get("rerun"))
     return rc
+
+
+class _Rerun:
+    """`--rerun`: the viewer started for this run (hil.viz.session) and the end of its recording."""
+
+    def __init__(self, viewer: object | None, plan: object | None) -> None:
+        self.viewer, self.plan = viewer, plan
+
+    @staticmethod
+    def start(words: list[str] | None, out: Path) -> _Rerun:
+        from hil.viz import session
+
+        mode, url = session.parse_mode(words)
+        if mode == "off":
+            return _Rerun(None, None)
+        try:
+            viewer = session.Viewer.start(mode, url, out)
+        except RuntimeError as exc:
+            raise ConfigError("--rerun", str(exc)) from None
+        plan = session.new_plan(mode, viewer.url)
+        plan.web_url = viewer.web_url
+        plan.save(out)
+        (out / session.RRD_FILE).unlink(missing_ok=True)
+        if plan.web_url:
+            print(f"web viewer: {plan.web_url}", flush=True)
+        elif plan.url:
+            print(f"rerun: streaming to {plan.url}", flush=True)
+        return _Rerun(viewer, plan)
+
+    def finish(self, cfg: RunConfig, out: Path, summary: dict) -> dict:
+        """The node-internal signals into the recording, then DIR/run.rrd (a second Ctrl-C waits for it)."""
+        from hil.viz.final import finish_stack
+
+        old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            return finish_stack(cfg, out, self.plan, summary)  # type: ignore[arg-type]
+        except Exception as exc:  # the run's record stands without its recording
+            return {"error": f"{type(exc).__name__}: {exc}"}
+        finally:
+            signal.signal(signal.SIGINT, old)
+
+    def report(self, con: Console, out: Path, info: dict | None) -> None:
+        from hil.viz import session
+
+        if self.plan is None:
+            return
+        try:
+            if info and not info.get("error"):
+                con.print(f"recording: {out / session.RRD_FILE}; open it with: {session.open_command(out)}")
+            else:
+                con.print(f"recording: not written: {(info or {}).get('error')}")
+            if self.plan.mode == "serve":  # type: ignore[attr-defined]
+                session.wait_for_interrupt(f"web viewer: {self.plan.web_url} (Ctrl-C to stop)")  # type: ignore
+        finally:
+            self.viewer.stop()  # type: ignore[union-attr]

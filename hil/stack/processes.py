@@ -32,7 +32,7 @@ class Process:
     emulates: str
     priority: int  # SCHED_FIFO priority in realtime (higher preempts); 0: never FIFO
     nice: int = 0  # under SCHED_OTHER
-    kind: Literal["node", "tap"] = "node"
+    kind: Literal["node", "tap", "monitor"] = "node"
 
     def command(self, config: Path, out: Path) -> list[str]:
         return [sys.executable, "-m", "hil.stack.shell", self.name, "--config", str(config), "--out", str(out)]
@@ -43,6 +43,9 @@ PROCESSES: tuple[Process, ...] = (
     # anything else on the machine, so that no other load can starve it into losing frames; it
     # polls every 5 ms rather than being woken by each frame (see hil.stack.tap).
     Process("bus_tap", "CAN analyser: candump logs and per-cycle bus load", 1, nice=10, kind="tap"),
+    # The Rerun monitor (hil.stack.monitor): like the tap, below every node and polling every 20 ms;
+    # started only when the run records (`--rerun` not off).
+    Process("monitor", "CAN analyser's trace window: the run, live, in Rerun", 1, nice=19, kind="monitor"),
     Process("plant", "the arm's physics behind the DAC/encoder wiring", 40),
     *(Process(f"joint_{j}", f"TMS-320 joint controller {j}", 60 - j) for j in range(1, 7)),
     Process("dynamics", "Marinc Newton-Euler coprocessor", 50),
