@@ -26,7 +26,7 @@ from hil.bus.codec import Codec
 Frame = Any  # an instance of Codec.frame(name): a named tuple with class attributes NAME, ID, BUS
 Handler = Callable[[Any, float], list]
 NEVER = float("inf")
-IDLE_S = 0.05  # before and after the run: heartbeats (and the boot check) this often
+IDLE_S = 0.02  # before and after the run: heartbeats (and the boot check) this often
 
 # Node ids on the bus (CANopen style: heartbeat 0x700 + id). The DBC uses them too.
 NODE_IDS = {

@@ -38,11 +38,22 @@ def effective_config(cfg: RunConfig, n: int) -> RunConfig:
     return cfg
 
 
+_last: tuple[RunConfig, tuple[RunConfig, ArmModel, Trajectory]] | None = None
+
+
 def load_run(cfg: RunConfig) -> tuple[RunConfig, ArmModel, Trajectory]:
+    """The arm and the trajectory of a run. The last result is kept: the launcher loads the run
+    once before it forks, and every process it forks then finds it here instead of parsing the
+    URDF and sampling the trajectory again (all of it immutable)."""
+    global _last
+    if _last is not None and _last[0] is cfg:
+        return _last[1]
     arm = load_arm(cfg.drive_path)
     check_per_joint(cfg, arm.n, list(arm.J))
-    cfg = effective_config(cfg, arm.n)
-    return cfg, arm, make_trajectory(cfg, arm.n)
+    eff = effective_config(cfg, arm.n)
+    result = (eff, arm, make_trajectory(eff, arm.n))
+    _last = (cfg, result)
+    return result
 
 
 def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec: Codec | None = None) -> NodeBase:
