@@ -41,8 +41,25 @@ difference.
 
 Wrong changes these tests catch
 -------------------------------
-Each was made by hand in a scratch copy of hil, one at a time (docs/testing.md, "Oracle tests",
-has the table with the tests that failed for each).
+Each was made by hand in a scratch copy of hil, one at a time; docs/testing.md ("Oracle tests")
+has the full table of 22 changes and every test that failed. In short:
+
+| wrong change in hil | caught by (among others) |
+|---|---|
+| viscous friction's sign flipped | test_option_matches_oracle[viscous], test_scheme_matches_oracle[*] |
+| structural mode damping halved | test_option_matches_oracle[structural_modes], test_scheme_matches_oracle[*] |
+| joint controller always u3 | test_scheme_matches_oracle[IJC1, IJC2, CT1, CT2, RCT1, RCT2] |
+| mass or inertia error ignored or sign flipped | test_option_matches_oracle[mass_error / inertia_error] |
+| payload ignored, or its COM not merged | test_option_matches_oracle[payload] |
+| velocity filter alpha wrong | test_option_matches_oracle[velocity_filter] |
+| kp or kv override ignored | test_option_matches_oracle[gain_override] |
+| CT computing RCT (h dropped) | test_scheme_matches_oracle[CT1, CT2, CT3] |
+| RCT computing CT | test_scheme_matches_oracle[RCT1, RCT2, RCT3] |
+| Coulomb sign, amplifier lag doubled | test_option_matches_oracle[coulomb / amplifier_lag] |
+| current limit not applied, lock ignored | test_option_matches_oracle[step_saturated / locked_joints] |
+| miss policy ijc holding instead | test_option_matches_oracle[miss_ijc] |
+| DAC or encoder rounding down | test_quantized_scheme_matches_oracle[*], test_hils_quantizers_hand_computed |
+| count difference losing the wrap | nearly every test |
 """
 
 from __future__ import annotations
@@ -207,6 +224,14 @@ def test_quantized_scheme_matches_oracle(base: RunConfig, scheme: str) -> None:
     for key, tol in TOL_Q.items():
         diff = np.abs(a[key][:upto] - o[key][:upto])
         assert np.all(diff <= tol), f"{key} before the first rounding flip (cycle {k0}): {_worst(diff)} > {tol:g}"
+    if k0 is not None:
+        # A count flipped on true states that agree: then the angle sat on a half count, and the
+        # counts are one apart. (A wrong quantizer differs from the oracle's anywhere in a count.)
+        for j in np.flatnonzero(a["enc"][k0] != o["enc"][k0]):
+            x = o["q_true"][k0, j] / COUNT
+            assert abs(x % 1.0 - 0.5) <= TOL_Q["q_true"] / COUNT, (
+                f"cycle {k0}, joint {j + 1}: count {a['enc'][k0, j]} != {o['enc'][k0, j]} at {x:.4f} counts")
+            assert abs(loop.count_difference(a["enc"][k0, j], o["enc"][k0, j], lp.cpr[j])) == 1
     if k0 is not None and np.array_equal(a["enc"][k0], o["enc"][k0]):
         # A code flipped on identical counts: then the torque before rounding sat on a half code.
         j = int(np.flatnonzero(a["code"][k0] != o["code"][k0])[0])
