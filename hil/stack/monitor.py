@@ -1,20 +1,22 @@
-"""The monitor: a CAN analyser's trace window on both buses, streaming the run into Rerun as it goes.
+"""The monitor: the bus tap's trace window, streaming the run into Rerun as it goes.
 
-A row of the process table (kind "monitor"), like the bus tap: off the 2 ms path, at the lowest
-priority (FIFO 1 in realtime, below every node; nice 19 otherwise), polling its sockets every
-POLL_S rather than being woken by each frame, with buffers deep enough for seconds of starvation.
-It decodes every frame with the DBC (hil.bus.codec) into per-cycle arrays and, every FLUSH_S, sends
-the cycles that are complete to Rerun as one Arrow record batch (hil.viz.columns), never one log
-call per sample. The arm is posed every tenth cycle (50 Hz) from the joints' measured angles.
+A row of the process table (kind "monitor"), like the tap: off the 2 ms path, at the lowest priority
+(FIFO 1 in realtime, below every node; nice 19 otherwise). Every POLL_S it reads what the tap has
+added to its candump logs (DIR/ctrl.log, DIR/wiring.log: every frame of both buses with the kernel's
+receive time stamp), so the buses carry no receiver more and no sender pays for it. It decodes the
+frames with the DBC (hil.bus.codec) into per-cycle arrays and, every FLUSH_S, sends the cycles that are
+complete on both buses to Rerun as one Arrow record batch (hil.viz.columns), never one log call per
+sample. The arm is posed every tenth cycle (50 Hz) from the joints' measured angles.
 
 What it shows is what the buses carry, plus the supervisor's plan (q_d, qd_d, from the same config:
 the same trajectory, bit for bit; each SETPOINT frame is checked against it), plus the OS's account
-of every node's CPU time (/proc/PID/schedstat). Timing is measured on the bus: a node's response is
-from the frame that releases it to the frame it answers with, on the kernel's receive time stamps.
-What only the nodes know (the plant's true state, the torque split, each cycle's deadline verdict)
-the launcher adds at the end (hil.viz.final).
+of every process's CPU time (/proc/PID/schedstat). Timing is measured on the bus: a node's response
+is from the frame that releases it to the frame it answers with, on the receive time stamps. What only
+the nodes know (the plant's true state, the torque split, each cycle's deadline verdict) the launcher
+adds at the end (hil.viz.final).
 
-It never takes the run down: whatever fails in it is reported in its log, and it exits 0.
+It never takes the run down: whatever fails in it is reported in its log and it exits 0, and the
+launcher does not count it among the nodes that must live (a SIGKILL included).
 """
 
 from __future__ import annotations
@@ -45,7 +47,8 @@ STALL_S = 2.0  # the wiring log silent this long (the plant gone) holds the cont
 LIVE_PART = "live.rrd"
 RECORD_FILE = "monitor.json"
 COMMAND_NAMES = {v: k for k, v in COMMANDS.items()}
-STOP = COMMANDS["STOP"]
+STOP, SHUTDOWN = COMMANDS["STOP"], COMMANDS["SHUTDOWN"]
+END_WAIT_S = 5.0  # after SHUTDOWN on the control bus, the longest wait for the tap to log the wiring bus's
 EMCY_TEXT = {0: "error reset", 1: "deadline missed"}
 MAX_EVENTS = 10_000
 CPU_OF = lay.CPU_OF
@@ -119,6 +122,7 @@ class Monitor:
         self.cpu = {p: full(N) for p in CPU_OF}
         self.bus_cycle = dict.fromkeys(lay.BUSES, -1)
         self.stopped = dict.fromkeys(lay.BUSES, False)
+        self.shut = dict.fromkeys(lay.BUSES, False)  # SHUTDOWN seen in that bus's log
         self.after_stop = frozenset(codec.frame_id(x) for x in codec.names()
                                     if x == "RUN_CONTROL" or x.startswith(("STATS_", "HEARTBEAT_", "EMCY_")))
         self.wire_time = {}
@@ -131,8 +135,9 @@ class Monitor:
         self.k_wiring = -1  # the last encoder frame's cycle (the two logs are read at different moments)
         self.wiring_at = time.monotonic()  # when the wiring log last grew
         self.emitted = 0  # cycles below this are sent
-        self.events: list[tuple[int, str, str]] = []
-        self.sent_events = 0
+        self.events: list[tuple[int, str, str]] = []  # sent when their cycle is known
+        self.pending: list[tuple[float, str, str]] = []  # (time stamp, level, text): cycle not yet known
+        self.n_events = 0
         self.node_state: dict[str, str] = {}
         self.frames = dict.fromkeys(lay.BUSES, 0)
         self.bad_frames = 0
@@ -235,7 +240,7 @@ class Monitor:
     def on_run_control(self, f: tuple, ts: float, j: int) -> None:
         cmd = COMMAND_NAMES.get(f.command, str(f.command))
         extra = f" ({f.n_cycles} cycles, seed {f.seed})" if cmd == "START" else ""
-        self._event(self._cycle_at(ts), "INFO", f"RUN_CONTROL {cmd}{extra}")
+        self._event_at(ts, "INFO", f"RUN_CONTROL {cmd}{extra}")
         if cmd == "START":
             self.started = True
             self.cpu_at_start = _cpu()
@@ -251,7 +256,7 @@ class Monitor:
         if state != old:
             self.node_state[node] = state
             level = "ERROR" if state == "FAULT" else "INFO"
-            self._event(self._cycle_at(ts), level, f"{node}: {old or 'UNKNOWN'} -> {state}")
+            self._event_at(ts, level, f"{node}: {old or 'UNKNOWN'} -> {state}")
 
     def on_emcy(self, f: tuple, ts: float, j: int) -> None:
         node = type(f).NAME[len("EMCY_"):].lower()
@@ -260,8 +265,29 @@ class Monitor:
         self._event(int(f.cycle), "INFO" if f.code == 0 else "WARN", f"EMCY {node}{joint}: {what} (cycle {f.cycle})")
 
     def _event(self, k: int, level: str, text: str) -> None:
-        if len(self.events) < MAX_EVENTS:
+        if self.n_events < MAX_EVENTS:
+            self.n_events += 1
             self.events.append((k, level, text))
+
+    def _event_at(self, ts: float, level: str, text: str) -> None:
+        """An event at a time stamp: its cycle is the one under way then, known once the control log has
+        reached that time (the wiring log may be read ahead of it)."""
+        if self.n_events < MAX_EVENTS:
+            self.n_events += 1
+            self.pending.append((ts, level, text))
+
+    def _resolve_events(self, final: bool) -> None:
+        if not self.pending:
+            return
+        seen = self.ts_sync[: min(max(self.k, 0), self.N) + 1]
+        t_last = np.nanmax(seen) if self.k >= 0 and np.isfinite(seen).any() else -np.inf
+        keep = []
+        for ts, level, text in self.pending:
+            if ts <= t_last or final:
+                self.events.append((self._cycle_at(ts), level, text))
+            else:
+                keep.append((ts, level, text))
+        self.pending = keep
 
     def drain(self, b: str) -> None:
         h, busy, wire = self.h, self.busy[b], self.wire_time
@@ -282,6 +308,8 @@ class Monitor:
                     fn(f, ts, j)
                 if is_run and f.command == STOP:
                     self.stopped[b] = True
+                if is_run and f.command == SHUTDOWN:
+                    self.shut[b] = True
             # Bus load: a cycle of a bus runs from its marker frame to the next (as the tap counts it).
             if self.stopped[b] and fid in after_stop:
                 continue
@@ -318,8 +346,6 @@ class Monitor:
     def sample_cpu(self) -> None:
         """Each process's CPU time now (ns on the CPU, /proc/PID/schedstat), stamped with the wall clock;
         `_resolve_cpu` turns two samples into CPU per cycle once the log has reached their times."""
-        if not self.started:
-            return
         wall = time.time()
         if len(self.pids) < len(CPU_OF) and wall - self.pid_scan > 1.0:
             self.pid_scan = wall
@@ -399,9 +425,10 @@ class Monitor:
             arrays.update(self.timing_arrays(k0, min(upto, self.N)))
             signals.log_arrays(self.rec, arrays, k0, upto, self.T, self.arm, tree=self.tree, first=k0)
             self.emitted = upto
-        if len(self.events) > self.sent_events:
-            signals.log_text(self.rec, lay.EVENTS_BUS, self.events[self.sent_events:], self.T)
-            self.sent_events = len(self.events)
+        self._resolve_events(final=upto > self.N)
+        if self.events:
+            signals.log_text(self.rec, lay.EVENTS_BUS, self.events, self.T)
+            self.events = []
 
     # -- the loop ---------------------------------------------------------------------------------
     def run(self, ready: object | None = None) -> int:
@@ -431,9 +458,16 @@ class Monitor:
                     # for long.
                     k = self.k if now - self.wiring_at > STALL_S else min(self.k, self.k_wiring)
                     self.emit(k - 1)
-            time.sleep(POLL_S)  # what was sent just before SHUTDOWN or the signal
-            for b in lay.BUSES:
-                self.drain(b)
+            # The rest: the tap logs one bus after the other, so the wiring log may still be catching up
+            # (until its copy of SHUTDOWN; after a signal, until neither log grows).
+            t_end = time.monotonic() + END_WAIT_S
+            while time.monotonic() < t_end:
+                time.sleep(POLL_S)
+                before = sum(self.frames.values())
+                for b in lay.BUSES:
+                    self.drain(b)
+                if all(self.shut.values()) or (not self.shutdown and sum(self.frames.values()) == before):
+                    break
             if self.rec is not None:
                 self.sample_cpu()
                 self.emit(self.N + 1)
@@ -458,7 +492,7 @@ class Monitor:
         if self.cpu_at_start is not None:
             run_cpu = (self.cpu_at_stop if self.cpu_at_stop is not None else _cpu()) - self.cpu_at_start
         record = {"name": "monitor", "frames": self.frames, "bad_frames": self.bad_frames,
-                  "cycles_sent": self.emitted, "events": len(self.events), "setpoint_mismatch": self.setpoint_mismatch,
+                  "cycles_sent": self.emitted, "events": self.n_events, "setpoint_mismatch": self.setpoint_mismatch,
                   "cpu_s": _cpu(), "cpu_run_s": run_cpu, "pids": self.pids, "error": self.error}
         self.parts.mkdir(parents=True, exist_ok=True)
         tmp = self.parts / f"{RECORD_FILE}.tmp"
