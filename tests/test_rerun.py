@@ -105,7 +105,8 @@ def test_recording_equals_the_traces(t1_run: Path) -> None:
     s = json.loads((out / "summary.json").read_text())
     rec = s["rerun"]
     assert rec["error"] is None and rec["mode"] == "save" and rec["application_id"] == lay.APP_ID
-    assert rec["monitor"]["bad_frames"] == 0 and rec["monitor"]["setpoint_mismatch"] == 0
+    mon = rec["monitor"]
+    assert mon["bad_frames"] == 0 and mon["setpoint_mismatch"] == 0 and mon["too_late"] == 0, mon
 
     scalars, texts, (recordings, blueprints) = read_rrd(rrd)
     # One recording (the launcher's id, written by the monitor and the end-of-run pass), one blueprint.
@@ -140,14 +141,16 @@ def test_recording_equals_the_traces(t1_run: Path) -> None:
     # Every documented entity is there (a CT run: the torque split too), and nothing outside the layout.
     documented = {f"/{lay.joint(j, g, x)}" for j in JOINTS for g, xs in lay.JOINT_SERIES.items() for x in xs}
     documented |= {f"/{lay.joint(j, x)}" for j in JOINTS for x in lay.JOINT_SINGLE}
-    documented |= {f"/{lay.timing(n, 'response_us')}" for n in lay.NODES}
+    documented |= {f"/{lay.timing(n, 'response_us')}" for n in lay.RESPONSE_OF}
     documented |= {f"/{lay.timing(p, 'cpu_per_cycle_us')}" for p in lay.CPU_OF}
     documented |= {f"/{lay.timing('supervisor', 'sync_interval_us')}",
                    f"/{lay.timing('dynamics', 'torque_latency_us')}"}
     documented |= {f"/{lay.bus_load(b)}" for b in lay.BUSES}
     missing = documented - set(scalars)
     assert not missing, sorted(missing)
-    assert {p.split("/")[1] for p in scalars} <= {"joints", "timing", "bus"}
+    sometimes = {f"/{lay.timing(f'joint_{j}', 'deadline_miss')}" for j in JOINTS}  # only where a cycle missed
+    sometimes.add(f"/{lay.timing('supervisor', 'release_lateness_us')}")  # realtime only
+    assert set(scalars) - documented <= sometimes, sorted(set(scalars) - documented - sometimes)
     load = trace.load(out / "bus_load.npz")
     ctrl = scalars[f"/{lay.bus_load('ctrl')}"]
     assert 0.4 < np.median(ctrl["value"]) < 0.7 and ctrl["cycle"].size >= load["bus_load_ctrl"].size - 2

@@ -43,7 +43,6 @@ from hil.viz import layout as lay
 
 POLL_S = 0.02
 FLUSH_S = 0.2
-STALL_S = 2.0  # the wiring log silent this long (the plant gone) holds the control bus's cycles back no longer
 LIVE_PART = "live.rrd"
 RECORD_FILE = "monitor.json"
 COMMAND_NAMES = {v: k for k, v in COMMANDS.items()}
@@ -133,7 +132,6 @@ class Monitor:
             self.wire_time[info.frame_id] = frame_time_s(info.length, info.is_fd, s.bitrate, rate)
         self.k = -1  # the last SYNC's cycle
         self.k_wiring = -1  # the last encoder frame's cycle (the two logs are read at different moments)
-        self.wiring_at = time.monotonic()  # when the wiring log last grew
         self.emitted = 0  # cycles below this are sent
         self.events: list[tuple[int, str, str]] = []  # sent when their cycle is known
         self.pending: list[tuple[float, str, str]] = []  # (time stamp, level, text): cycle not yet known
@@ -141,6 +139,7 @@ class Monitor:
         self.node_state: dict[str, str] = {}
         self.frames = dict.fromkeys(lay.BUSES, 0)
         self.bad_frames = 0
+        self.too_late = 0  # frames that came after their cycle was sent (not in the live part)
         self.setpoint_mismatch = 0
         self.shutdown = False
         self.stopping = False
@@ -210,6 +209,8 @@ class Monitor:
 
     def on_state(self, f: tuple, ts: float, j: int) -> None:
         k = self._cycle(f.cycle)
+        if k < self.emitted:
+            self.too_late += 1  # its cycle was sent already
         if 0 <= k < self.N:
             a = self.a
             a["q"][k, j] = encoder_angle(float(f.enc_count), self.cpr[j])
@@ -225,6 +226,8 @@ class Monitor:
 
     def on_dac(self, f: tuple, ts: float, j: int) -> None:
         k = self._cycle(f.cycle)
+        if k < self.emitted:
+            self.too_late += 1  # its cycle was sent already
         if 0 <= k < self.N:
             self.a["code"][k, j] = f.code
             self.ts_dac[k, j] = ts
@@ -233,6 +236,8 @@ class Monitor:
         k = self._cycle(f.cycle)
         if k > self.k_wiring:
             self.k_wiring = k  # the plant has answered cycle k - 1
+        if k < self.emitted:
+            self.too_late += 1  # its cycle was sent already
         if 0 <= k <= self.N:
             self.a["enc_true"][k, j] = f.count
             self.ts_enc[k, j] = ts
@@ -322,8 +327,6 @@ class Monitor:
             if 0 <= c <= N:
                 busy[c] += wire.get(fid, 0.0)
         self.frames[b] += n
-        if n and b == "wiring":
-            self.wiring_at = time.monotonic()
         self.bad_frames += self.logs[b].bad
         self.logs[b].bad = 0
 
@@ -400,12 +403,6 @@ class Monitor:
             first_enc = np.min(self.ts_enc[k0 + 1:k1 + 1], axis=1)
             last_dac = np.max(self.ts_dac[k0:k1], axis=1)
         out[lay.timing("plant", "response_us")] = (first_enc - last_dac) * 1e6
-        if not self.realtime:
-            # Lockstep: the supervisor releases the next cycle once this one's frames are in.
-            with np.errstate(all="ignore"):
-                last = np.nanmax(np.column_stack([self.ts_torque[k0:k1], self.ts_state[k0:k1],
-                                                  self.ts_enc[k0 + 1:k1 + 1]]), axis=1)
-            out[lay.timing("supervisor", "response_us")] = (self.ts_sync[k0 + 1:k1 + 1] - last) * 1e6
         for p, a in self.cpu.items():
             out[lay.timing(p, "cpu_per_cycle_us")] = a[k0:k1]
         for b in lay.BUSES:
@@ -454,10 +451,9 @@ class Monitor:
                     t_flush = now + FLUSH_S
                     self.sample_cpu()
                     # A cycle is complete once the one after next has begun on both buses (a late frame
-                    # of the last one may still be on its way); a silent wiring bus holds nothing back
-                    # for long.
-                    k = self.k if now - self.wiring_at > STALL_S else min(self.k, self.k_wiring)
-                    self.emit(k - 1)
+                    # of the last one may still be on its way; the tap logs one bus after the other, so
+                    # the wiring log may lag the control log by seconds when the machine is loaded).
+                    self.emit(min(self.k, self.k_wiring) - 1)
             # The rest: the tap logs one bus after the other, so the wiring log may still be catching up
             # (until its copy of SHUTDOWN; after a signal, until neither log grows).
             t_end = time.monotonic() + END_WAIT_S
@@ -493,6 +489,7 @@ class Monitor:
             run_cpu = (self.cpu_at_stop if self.cpu_at_stop is not None else _cpu()) - self.cpu_at_start
         record = {"name": "monitor", "frames": self.frames, "bad_frames": self.bad_frames,
                   "cycles_sent": self.emitted, "events": self.n_events, "setpoint_mismatch": self.setpoint_mismatch,
+                  "too_late": self.too_late,
                   "cpu_s": _cpu(), "cpu_run_s": run_cpu, "pids": self.pids, "error": self.error}
         self.parts.mkdir(parents=True, exist_ok=True)
         tmp = self.parts / f"{RECORD_FILE}.tmp"

@@ -14,7 +14,8 @@ Timelines: `sim_time` (a duration, k * period) and `cycle` (a sequence, k). Join
 
 and per node, per bus, the arm and the events:
 
-    timing/NODE/response_us, timing/P/cpu_per_cycle_us (P: a node, bus_tap, monitor), timing/joint_N/deadline_miss
+    timing/NODE/response_us (not the supervisor), timing/P/cpu_per_cycle_us (P: a node, bus_tap, monitor),
+    timing/joint_N/deadline_miss
     timing/supervisor/sync_interval_us, timing/supervisor/release_lateness_us (realtime)
     timing/dynamics/torque_latency_us
     bus/{ctrl,wiring}/load                           fraction of the cycle
@@ -36,6 +37,10 @@ EVENTS_BUS = "events/bus"  # run commands, node states and EMCY frames, as the m
 EVENTS_RUN = "events/run"  # the supervisor's record and the launcher's exit, written at the end
 BUSES = ("ctrl", "wiring")
 NODES = ("supervisor", "dynamics", *(f"joint_{j}" for j in range(1, 7)), "plant")
+# timing/NODE/response_us: from the frame that releases the node to the frame it answers with (the
+# supervisor is released by its clock or the lockstep barrier: its timing is sync_interval_us and,
+# in realtime, release_lateness_us)
+RESPONSE_OF = NODES[1:]
 CPU_OF = ("bus_tap", "monitor", *NODES)  # timing/P/cpu_per_cycle_us, from the OS
 
 # Per joint: (group, series) -> what it is. The group is one plot per joint.
@@ -86,7 +91,7 @@ def series_styles(n_joints: int = 6) -> list[tuple[str, Any]]:
         out.append((joint(j, "encoder_count"), rr.SeriesLines(names="encoder count")))
         out.append((timing(f"joint_{j}", "deadline_miss"),
                     rr.SeriesPoints(names=f"joint_{j} miss", markers="cross", marker_sizes=4.0)))
-    for node in NODES:
+    for node in RESPONSE_OF:
         out.append((timing(node, "response_us"), rr.SeriesLines(names=node)))
     for p in CPU_OF:
         out.append((timing(p, "cpu_per_cycle_us"), rr.SeriesLines(names=p)))
@@ -118,7 +123,8 @@ def blueprint(n_joints: int = 6, title: str = "hil") -> Any:
     joints = [f"joint_{j}" for j in range(1, n_joints + 1)]
     timing_view = rrb.TimeSeriesView(
         origin="/timing", name="response on the bus (us)", plot_legend=rrb.PlotLegend(visible=False),
-        contents=[*(f"/{timing(x, 'response_us')}" for x in NODES), f"/{timing('dynamics', 'torque_latency_us')}"])
+        contents=[*(f"/{timing(x, 'response_us')}" for x in RESPONSE_OF),
+                  f"/{timing('dynamics', 'torque_latency_us')}"])
     hidden = rrb.PlotLegend(visible=False)
     cpu_view = rrb.TimeSeriesView(origin="/timing", name="CPU per cycle (us)", plot_legend=hidden,
                                   contents=[f"/{timing(x, 'cpu_per_cycle_us')}" for x in CPU_OF])
