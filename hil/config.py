@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
@@ -183,6 +183,66 @@ class SimSection(_Strict):
     wire: Literal["dbc", "ideal"] = "dbc"
 
 
+class _Fault(_Strict):
+    """What every fault has: when it starts (`at_s` or `at_cycle`, default the first cycle) and how
+    long it lasts (`duration_s` or `cycles`, default to the end), and a seeded probability where it
+    applies (a babbler: that each of its frames is sent; a slowed bus: that it is slow in a cycle)."""
+
+    at_s: float | None = Field(None, ge=0.0)
+    at_cycle: int | None = Field(None, ge=0)
+    duration_s: float | None = Field(None, gt=0.0)
+    cycles: int | None = Field(None, ge=1)
+    probability: float = Field(1.0, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _one_start_one_length(self) -> _Fault:
+        if self.at_s is not None and self.at_cycle is not None:
+            raise ValueError("at_cycle: give at_s or at_cycle, not both")
+        if self.duration_s is not None and self.cycles is not None:
+            raise ValueError("cycles: give duration_s or cycles, not both")
+        return self
+
+    def window(self, period_s: float, n_cycles: int) -> tuple[int, int]:
+        """The first and last cycle the fault is on (inclusive)."""
+        first = self.at_cycle if self.at_cycle is not None else round((self.at_s or 0.0) / period_s)
+        if self.cycles is not None:
+            n = self.cycles
+        elif self.duration_s is not None:
+            n = max(1, round(self.duration_s / period_s))
+        else:
+            n = n_cycles
+        return first, min(first + n, n_cycles) - 1
+
+
+class BabbleFault(_Fault):
+    """A babbling node: it floods the control bus with one high-priority frame (CAN timing model)."""
+
+    kind: Literal["babble"]
+    node: str = Field("babbler", min_length=1, description="who babbles, for the record")
+    frame: str | None = Field(None, description="a DBC frame whose id it floods; default id 0x001")
+    can_id: int | None = Field(None, ge=0, le=0x7FF)
+    n_bytes: int = Field(8, ge=0, le=64)
+    every_us: float = Field(gt=0.0, le=100_000.0, description="it queues one frame this often")
+
+    @model_validator(mode="after")
+    def _one_id(self) -> BabbleFault:
+        if self.frame is not None and self.can_id is not None:
+            raise ValueError("can_id: give frame or can_id, not both")
+        return self
+
+
+class BitrateFault(_Fault):
+    """The control bus at a lower bit rate (a misconfigured node, a long cable)."""
+
+    kind: Literal["bitrate"]
+    bus: Literal["ctrl"] = "ctrl"
+    bitrate: int = Field(gt=0, le=1_000_000)
+    data_bitrate: int | None = Field(None, gt=0, le=8_000_000)
+
+
+Fault = Annotated[BabbleFault | BitrateFault, Field(discriminator="kind")]
+
+
 class RunConfig(_Strict):
     run: RunSection = RunSection()
     arm: ArmSection = ArmSection()
@@ -192,6 +252,8 @@ class RunConfig(_Strict):
     timing: TimingSection = TimingSection()
     bus: BusSection = BusSection()
     sim: SimSection = SimSection()
+    # `[[faults]]`: faults injected into the run (docs/faults.md).
+    faults: list[Fault] = Field(default_factory=list)
     # Where relative paths in this config resolve from; set by load_config.
     base_dir: str = Field(default=str(CONFIGS), exclude=True)
 
@@ -273,6 +335,14 @@ def load_config(path: str | Path | None = None) -> RunConfig:
             if isinstance(exc, ConfigError):
                 raise
             raise ConfigError(str(path), f"cannot read: {exc}") from exc
+    raw = _read_toml(path)
+    raw["base_dir"] = str(path.resolve().parent)
+    return parse_config(raw, source=str(path))
+
+
+def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """One TOML config as a dict. `base = "other.toml"` (relative to the file) reads that one first
+    and lays this file's tables over it, so that a variant states only what it changes."""
     try:
         with open(path, "rb") as fh:
             raw = tomllib.load(fh)
@@ -286,8 +356,21 @@ def load_config(path: str | Path | None = None) -> RunConfig:
         raise ConfigError(str(path), f"not UTF-8 text (byte {exc.start}); a TOML file must be UTF-8") from exc
     if "base_dir" in raw:
         raise ConfigError("base_dir", "unknown key")
-    raw["base_dir"] = str(path.resolve().parent)
-    return parse_config(raw, source=str(path))
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    if not isinstance(base, str):
+        raise ConfigError("base", f"must be a file name, got {base!r}")
+    base_path = (path.parent / base).resolve()
+    if base_path in seen or base_path == path.resolve():
+        raise ConfigError("base", f"{base!r} includes itself")
+    merged = _read_toml(base_path, (*seen, path.resolve()))
+    for key, val in raw.items():
+        if isinstance(val, dict) and isinstance(merged.get(key), dict):
+            merged[key] = {**merged[key], **val}
+        else:
+            merged[key] = val
+    return merged
 
 
 def check_per_joint(cfg: RunConfig, n: int, J: list[float] | None = None) -> None:

@@ -36,3 +36,14 @@ def test_a_config_that_is_not_utf8_exits_2_naming_the_file(tmp_path: Path, capsy
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and str(p) in err[0] and "UTF-8" in err[0]
     assert not (tmp_path / "never").exists()
+
+
+def test_a_variant_config_states_only_what_it_changes(tmp_path: Path) -> None:
+    (tmp_path / "base.toml").write_text('[run]\nscheme = "RCT2"\nseed = 4\n[plant]\nviscous_nms = [1, 1, 1, 0, 0, 0]\n')
+    (tmp_path / "v.toml").write_text('base = "base.toml"\n[run]\nseed = 7\n')
+    cfg = load_config(tmp_path / "v.toml")
+    assert (cfg.run.scheme, cfg.run.seed, cfg.plant.viscous_nms[0]) == ("RCT2", 7, 1.0)
+    (tmp_path / "loop.toml").write_text('base = "loop.toml"\n')
+    with pytest.raises(ConfigError) as exc:
+        load_config(tmp_path / "loop.toml")
+    assert exc.value.key == "base"

@@ -467,3 +467,18 @@ def test_encoder_noise_keeps_lockstep_equal_to_the_reference(stack_runner, tmp_p
     got = assert_equals_reference(out)
     q = got["enc_true"][:20, 1]  # joint 2 is held at 0 (locked): its counts are the noise alone
     assert len(set(q.tolist())) > 2
+
+
+def test_a_babbling_node_in_lockstep_equals_the_reference(stack_runner, tmp_path: Path) -> None:
+    # The CAN timing model is part of the coprocessor's virtual timeline: the stack's deadline misses
+    # under a babbling node are the reference's, cycle for cycle.
+    out = tmp_path / "babble"
+    babble = [{"kind": "babble", "node": "joint_3", "at_cycle": 30, "cycles": 20, "every_us": 100.0}]
+    rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.2, "faults": babble}, out)
+    assert rc == 0, _diag(out)
+    got = assert_equals_reference(out)
+    assert np.flatnonzero(got["miss"].any(axis=1)).tolist() == list(range(30, 50))
+    (rec,) = s["faults"]
+    assert rec["detected_cycle"] == 30 and rec["detection_latency_cycles"] == 0
+    emcy = [sig for _, sig in of(decoded(out)["ctrl"], "EMCY_JOINT_1") if sig["code"] == 1]
+    assert [sig["cycle"] for sig in emcy] == [30]  # the miss streak announced once, where it began

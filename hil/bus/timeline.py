@@ -1,39 +1,156 @@
-"""The virtual timeline of lockstep mode: when, after SYNC, the torques are in.
+"""The virtual timeline of lockstep mode: a CAN timing model of the control bus.
 
-A cycle's critical path on the control bus is SYNC, the joint controllers'
-compute, their six JOINT_STATE frames, the coprocessor's compute and TORQUE_CMD.
-Frames are counted back to back at their worst-case stuffed length; queueing and
-arbitration between senders are not modeled yet.
+CAN is a shared medium with bitwise arbitration. When the bus goes idle, every node
+with a frame queued starts sending; the lowest identifier wins and the others retry
+at the next idle bus; a frame, once won, is sent whole (no preemption) and takes its
+worst-case stuffed length at the configured rates (`hil.bus.load.frame_bits`, the
+interframe space included). `arbitrate` computes, for a set of transmit requests
+(ready time, id, length), when each one ends.
+
+`Timeline` puts one cycle's control-bus traffic on it, measured from the start of
+SYNC: SYNC; the heartbeats due in that cycle; six JOINT_STATEs, each ready once its
+controller has had SYNC and computed (`timing.joint_compute_us`); the TORQUE_CMD,
+ready once the coprocessor has all six states and has computed; the setpoints of
+the next cycle at 60 % of the period, as the realtime supervisor sends them; and
+whatever a fault adds (a babbling node's frames, a lower bit rate). Its answer is
+when the TORQUE_CMD has been received, which the joint controllers judge against
+their deadline. Lockstep is therefore deterministic, and a babbling node or a slow
+bus pushes the torques past the deadline as it would on a real bus.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import heapq
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 from hil.bus.codec import Codec
-from hil.bus.load import frame_time_s
+from hil.bus.load import frame_bits
 from hil.bus.settings import BusSettings
+from hil.plant.noise import uniform
+
+SETPOINT_PHASE = 0.6  # of the period: when the supervisor sends the next cycle's setpoints
+
+
+@dataclass(frozen=True, slots=True)
+class Request:
+    """One frame to send: ready at `ready_us`, `tx_us` long on the wire, arbitrating with `can_id`."""
+
+    ready_us: float
+    can_id: int
+    tx_us: float
+    name: str = ""
+
+
+def arbitrate(requests: Sequence[Request]) -> list[float]:
+    """When each request has been sent (µs), on one bus, non-preemptive, lowest id first."""
+    order = sorted(range(len(requests)), key=lambda i: requests[i].ready_us)
+    done = [0.0] * len(requests)
+    ready: list[tuple[int, float, int]] = []  # (id, ready time, index): the arbitration order
+    t, nxt = 0.0, 0
+    while nxt < len(order) or ready:
+        if not ready:  # the bus idles until the next frame is queued
+            t = max(t, requests[order[nxt]].ready_us)
+        while nxt < len(order) and requests[order[nxt]].ready_us <= t:
+            i = order[nxt]
+            heapq.heappush(ready, (requests[i].can_id, requests[i].ready_us, i))
+            nxt += 1
+        _, _, i = heapq.heappop(ready)
+        t += requests[i].tx_us
+        done[i] = t
+    return done
+
+
+@dataclass(frozen=True)
+class Babble:
+    """A node flooding one id: a frame queued every `every_us` over cycles [first, last], each with
+    `probability`, drawn from (seed, cycle, slot) so that every run with the seed babbles alike."""
+
+    first: int
+    last: int
+    can_id: int
+    n_bytes: int
+    every_us: float
+    probability: float = 1.0
+    seed: int = 0
+    stream: int = 0
+
+
+@dataclass(frozen=True)
+class SlowBus:
+    """The control bus at other bit rates over cycles [first, last], in each with `probability`."""
+
+    first: int
+    last: int
+    bitrate: float
+    data_bitrate: float
+    probability: float = 1.0
+    seed: int = 0
+    stream: int = 0
 
 
 @dataclass(frozen=True)
 class Timeline:
-    sync_us: float
-    state_us: float
-    torque_us: float
+    """One control-bus cycle on the CAN timing model; `torque_done_us(k, compute)` is its answer."""
+
+    codec: Codec
+    bus: BusSettings
     n_joints: int
     joint_compute_us: float
+    period_us: float = 2000.0
+    hb_every: int = 25
+    hb_ids: dict[str, int] = field(default_factory=dict)  # node name -> node id, for the heartbeats
+    babble: tuple[Babble, ...] = ()
+    slow: tuple[SlowBus, ...] = ()
 
     @classmethod
-    def from_config(cls, codec: Codec, ctrl: BusSettings, n_joints: int, joint_compute_us: float) -> Timeline:
-        def t(name: str) -> float:
-            info = codec.info(name)
-            return frame_time_s(info.length, info.is_fd, ctrl.bitrate, ctrl.data_bitrate) * 1e6
+    def from_config(cls, codec: Codec, ctrl: BusSettings, n_joints: int, joint_compute_us: float,
+                    period_s: float = 0.002, hb_every: int = 25, hb_ids: dict[str, int] | None = None,
+                    babble: tuple[Babble, ...] = (), slow: tuple[SlowBus, ...] = ()) -> Timeline:
+        return cls(codec, ctrl, n_joints, joint_compute_us, period_s * 1e6, hb_every, dict(hb_ids or {}),
+                   babble, slow)
 
-        return cls(t("SYNC"), t("JOINT_STATE_J1"), t("TORQUE_CMD"), n_joints, joint_compute_us)
+    def _rates(self, k: int) -> tuple[float, float]:
+        for s in self.slow:
+            if s.first <= k <= s.last and (s.probability >= 1.0 or uniform(s.seed, k, 0, s.stream) <= s.probability):
+                return s.bitrate, s.data_bitrate
+        return float(self.bus.bitrate), float(self.bus.data_bitrate if self.bus.fd else self.bus.bitrate)
 
-    def torque_done_us(self, dynamics_compute_us: float) -> float:
-        """Microseconds from the start of SYNC to the end of TORQUE_CMD."""
-        return (
-            self.sync_us + self.joint_compute_us + self.n_joints * self.state_us
-            + dynamics_compute_us + self.torque_us
-        )
+    def _request(self, name: str, ready_us: float, rates: tuple[float, float]) -> Request:
+        info = self.codec.info(name)
+        return Request(ready_us, info.frame_id, self._tx_us(info.length, info.is_fd, info.bitrate_switch, rates), name)
+
+    @staticmethod
+    def _tx_us(n_bytes: int, fd: bool, brs: bool, rates: tuple[float, float]) -> float:
+        nominal, data = frame_bits(n_bytes, fd)
+        return (nominal / rates[0] + data / (rates[1] if brs else rates[0])) * 1e6
+
+    def cycle(self, k: int, dynamics_compute_us: float) -> tuple[list[Request], list[float]]:
+        """Cycle k's requests and when each was sent; the TORQUE_CMD is the last request."""
+        rates = self._rates(k)
+        reqs = [self._request("SYNC", 0.0, rates)]
+        reqs += [self._request(f"SETPOINT_J{j}", SETPOINT_PHASE * self.period_us, rates)
+                 for j in range(1, self.n_joints + 1)]
+        for b in self.babble:
+            if b.first <= k <= b.last:
+                tx = self._tx_us(b.n_bytes, True, True, rates)
+                n = int(self.period_us // b.every_us)
+                reqs += [Request(i * b.every_us, b.can_id, tx, "BABBLE") for i in range(n)
+                         if b.probability >= 1.0 or uniform(b.seed, k, i, b.stream) <= b.probability]
+        sync_end = arbitrate(reqs)[0]
+        for node, node_id in self.hb_ids.items():
+            if (k + node_id) % self.hb_every == 0:
+                # The supervisor's goes with SYNC, the others' once they have taken SYNC in.
+                ready = 0.0 if node == "supervisor" else sync_end
+                reqs.append(self._request(f"HEARTBEAT_{node.upper()}", ready, rates))
+        first_state = len(reqs)
+        reqs += [self._request(f"JOINT_STATE_J{j}", sync_end + self.joint_compute_us, rates)
+                 for j in range(1, self.n_joints + 1)]
+        done = arbitrate(reqs)
+        states_in = max(done[first_state:first_state + self.n_joints])
+        reqs.append(self._request("TORQUE_CMD", states_in + dynamics_compute_us, rates))
+        return reqs, arbitrate(reqs)
+
+    def torque_done_us(self, k: int, dynamics_compute_us: float) -> float:
+        """Microseconds from the start of SYNC to the end of cycle k's TORQUE_CMD."""
+        return self.cycle(k, dynamics_compute_us)[1][-1]

@@ -134,7 +134,7 @@ class Dynamics(NodeBase):
             c = exec_us if self.measured else self.compute_us
             if self.jitter_us > 0:
                 c = max(0.0, c + self.rng.normal(0.0, self.jitter_us))
-            t_done = self.timeline.torque_done_us(c)
+            t_done = self.timeline.torque_done_us(k, c)
         self.timing.record(k, (now - self.sync_time) * 1e6 if self.realtime else 0.0, exec_us)
         out: list[Frame] = [self._Torque._make((k & 0xFFFF, int(min(round(t_done), 65535)), *codes))]
         if 0 <= k < self.n_cycles:

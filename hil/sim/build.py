@@ -9,7 +9,7 @@ from hil.config import RunConfig, check_per_joint
 from hil.dynamics_proc.node import Dynamics
 from hil.errors import ConfigError
 from hil.joint_ctrl.node import JointCtrl
-from hil.node import NodeBase
+from hil.node import NODE_IDS, NodeBase
 from hil.plant.node import PlantNode
 from hil.supervisor.node import Supervisor
 from hil.trajectory import Trajectory, by_name
@@ -51,9 +51,24 @@ def load_run(cfg: RunConfig) -> tuple[RunConfig, ArmModel, Trajectory]:
     arm = load_arm(cfg.drive_path)
     check_per_joint(cfg, arm.n, list(arm.J))
     eff = effective_config(cfg, arm.n)
-    result = (eff, arm, make_trajectory(eff, arm.n))
+    traj = make_trajectory(eff, arm.n)
+    if eff.faults:
+        from hil.faults import check_faults
+
+        check_faults(eff, default_codec(), traj.n_steps)
+    result = (eff, arm, traj)
     _last = (cfg, result)
     return result
+
+
+def make_timeline(cfg: RunConfig, n: int, codec: Codec, n_cycles: int) -> Timeline:
+    """The control bus's CAN timing model for this run (lockstep's virtual timeline), faults included."""
+    from hil.faults import timeline_faults
+
+    on_ctrl = ["supervisor", "dynamics", *(f"joint_{j}" for j in range(1, n + 1))]
+    babble, slow = timeline_faults(cfg, codec, n_cycles)
+    return Timeline.from_config(codec, cfg.bus.ctrl, n, cfg.timing.joint_compute_us, cfg.run.period_s,
+                                cfg.timing.heartbeat_cycles, {r: NODE_IDS[r] for r in on_ctrl}, babble, slow)
 
 
 def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec: Codec | None = None) -> NodeBase:
@@ -62,8 +77,7 @@ def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec
     if role == "supervisor":
         return Supervisor(cfg, traj, node_names(arm.n), codec)
     if role == "dynamics":
-        tl = Timeline.from_config(codec, cfg.bus.ctrl, arm.n, cfg.timing.joint_compute_us)
-        return Dynamics(cfg, arm, n_cycles, tl, codec)
+        return Dynamics(cfg, arm, n_cycles, make_timeline(cfg, arm.n, codec, n_cycles), codec)
     if role == "plant":
         return PlantNode(cfg, arm, n_cycles, codec)
     if role.startswith("joint_") and role[6:].isdigit() and 1 <= int(role[6:]) <= arm.n:

@@ -9,6 +9,7 @@ import numpy as np
 from hil.bus.codec import default_codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
+from hil.faults import fault_record
 from hil.sim import trace
 from hil.sim.build import build_node, load_run, node_names
 from hil.sim.engine import LocalEngine
@@ -40,6 +41,7 @@ class Trace:
             "max_vel_error_rad_s": ev,
             "deadline": trace.deadline_summary(self.arrays, cfg.timing.deadline_us, scheme.uses_dynamics),
             "bus": self.bus_load,
+            **({"faults": fault_record(cfg, self.arrays)} if cfg.faults else {}),
         }
 
 
