@@ -36,6 +36,7 @@ from hil.stack.tap import BUS_LOAD_FILE, TAP_FILE
 
 EXIT_OK, EXIT_NODE_DIED, EXIT_START_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 130
 GRACE_S = 3.0
+FINISH_S = 120.0  # the end of the Rerun recording (hil.viz.finisher), at most
 TAP_READY_S = 10.0
 _PR_SET_PDEATHSIG = 1
 PROC_TITLE = "hil-node"
@@ -290,8 +291,8 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
 class _Rerun:
     """`--rerun`: the viewer started for this run (hil.viz.session) and the end of its recording."""
 
-    def __init__(self, viewer: object | None, plan: object | None) -> None:
-        self.viewer, self.plan = viewer, plan
+    def __init__(self, viewer: object | None, plan: object | None, finisher: object | None = None) -> None:
+        self.viewer, self.plan, self.finisher = viewer, plan, finisher
 
     @staticmethod
     def start(words: list[str] | None, out: Path) -> _Rerun:
@@ -312,14 +313,34 @@ class _Rerun:
             print(f"web viewer: {plan.web_url}", flush=True)
         elif plan.url:
             print(f"rerun: streaming to {plan.url}", flush=True)
-        return _Rerun(viewer, plan)
+        # The end of the recording, warm (rerun imported) while the nodes boot (hil.viz.finisher).
+        import subprocess
+
+        (out / "logs").mkdir(exist_ok=True)
+        with open(out / "logs" / "rerun-finisher.log", "w") as log:
+            finisher = subprocess.Popen([sys.executable, "-m", "hil.viz.finisher"], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, stderr=log, text=True, start_new_session=True)
+        return _Rerun(viewer, plan, finisher)
 
     def finish(self, cfg: RunConfig, out: Path, summary: dict) -> dict:
         """The node-internal signals into the recording, then DIR/run.rrd (a second Ctrl-C waits for it)."""
+        import subprocess
+
         from hil.viz.final import finish_stack
 
         old = signal.signal(signal.SIGINT, signal.SIG_IGN)
         try:
+            proc = self.finisher
+            if proc is not None and proc.poll() is None:  # type: ignore[attr-defined]
+                try:
+                    answer, _ = proc.communicate(json.dumps({"out": str(out), "summary": summary}, default=float)
+                                                 + "\n", timeout=FINISH_S)  # type: ignore[attr-defined]
+                    lines = answer.strip().splitlines()
+                    if lines and lines[-1].startswith("{"):
+                        return json.loads(lines[-1])
+                except subprocess.TimeoutExpired:
+                    proc.kill()  # type: ignore[attr-defined]
+                    proc.wait()  # type: ignore[attr-defined]
             return finish_stack(cfg, out, self.plan, summary)  # type: ignore[arg-type]
         except Exception as exc:  # the run's record stands without its recording
             return {"error": f"{type(exc).__name__}: {exc}"}

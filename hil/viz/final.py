@@ -10,6 +10,7 @@ logs a whole reference run the same way, in one part.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -83,6 +84,7 @@ def finish_stack(cfg: Any, out: Path, plan: Plan, summary: dict) -> dict:
     from hil.sim import trace
     from hil.sim.build import load_run
 
+    t0 = time.monotonic()
     cfg, arm, _ = load_run(cfg)
     parts = out / PARTS_DIR
     final = parts / FINAL_PART
@@ -121,7 +123,9 @@ def finish_stack(cfg: Any, out: Path, plan: Plan, summary: dict) -> dict:
         signals.log_text(rec, lay.EVENTS_RUN, _run_events(summary), T)
     finally:
         close_stream(rec)
+    t1 = time.monotonic()
     err = merge([live, final], out / RRD_FILE)
+    info["finish_s"] = {"log": t1 - t0, "merge": time.monotonic() - t1}
     if err is None:
         for p in (live, final):
             p.unlink(missing_ok=True)
