@@ -18,7 +18,9 @@ Where the VM cannot boot (not root, no qemu, no kernel image, ...), the test ski
 that is a failure (conftest.skip_or_fail). Under emulation a lockstep cycle takes about 0.1 s and
 `hil run` takes minutes to import and start nine processes, so the heartbeat and start timeouts are
 raised (configs/vcan_vm.toml) and the run folder is staged in the guest's memory (scripts/vcan-vm
---stage). About 3-4 minutes in all with the kernels compiled on the host (scripts/vcan-vm does that).
+--stage). 6-6.5 minutes in all on the project's shared 2-vCPU machine under load (load average 5-12),
+with the kernels compiled on the host (scripts/vcan-vm does that); most of it is Python importing hil
+under emulation.
 """
 
 from __future__ import annotations
@@ -67,7 +69,7 @@ def _tail(path: Path, n: int = 4000) -> str:
     return path.read_text(errors="replace")[-n:] if path.exists() else f"({path.name} missing)"
 
 
-def test_stack_on_socketcan_in_a_vm(private_netns, tmp_path: Path, record_property) -> None:
+def test_stack_on_socketcan_in_a_vm(private_netns, tmp_path: Path) -> None:
     why = vcan_vm.unavailable()
     if why:
         skip_or_fail(why)
@@ -86,7 +88,6 @@ def test_stack_on_socketcan_in_a_vm(private_netns, tmp_path: Path, record_proper
     except TimeoutError as exc:
         pytest.fail(str(exc))
     wall = time.monotonic() - t0
-    record_property("vm_wall_s", round(wall, 1))
     print(f"\nvcan VM: scripts/vcan-vm took {wall:.1f} s (boot, start-up and run)")
     diag = f"scripts/vcan-vm exited {done.returncode} after {wall:.0f} s\n{done.stdout[-4000:]}\n" + "\n".join(
         f"--- logs/{f.name}\n{_tail(f, 2000)}" for f in sorted((out / "logs").glob("*.log")) if f.stat().st_size)
@@ -134,7 +135,7 @@ def test_stack_on_socketcan_in_a_vm(private_netns, tmp_path: Path, record_proper
         if not np.array_equal(got[key], ref[key], equal_nan=True):
             where = np.argwhere(~((got[key] == ref[key]) | (np.isnan(got[key]) & np.isnan(ref[key]))))
             pytest.fail(f"{key}: the stack on SocketCAN differs from hil simulate, first at {where[:5].tolist()}")
-    record_property("arrays_equal", len(common))
+    print(f"vcan VM: {len(common)} trace arrays equal hil simulate's")
 
     # 3. The candump logs name the SocketCAN devices, and hold the whole run.
     db = cantools.database.load_file(str(DBC))
