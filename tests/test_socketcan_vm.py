@@ -16,8 +16,8 @@ up vcan0 and vcan1 (mtu 72, CAN FD), and a short lockstep run with `interface = 
 
 Where the VM cannot boot (not root, no qemu, no kernel image, ...), the test skips saying why; under CI
 that is a failure (conftest.skip_or_fail). Under emulation a lockstep cycle takes about 0.1 s and
-`hil run` takes minutes to import and start nine processes, so the heartbeat and start timeouts are
-raised (configs/vcan_vm.toml) and the run folder is staged in the guest's memory (scripts/vcan-vm
+`hil run` takes minutes to import and start nine processes, so the start timeout is raised
+(configs/vcan_vm.toml) and the run folder is staged in the guest's memory (scripts/vcan-vm
 --stage). 6-6.5 minutes in all on the project's shared 2-vCPU machine under load (load average 5-12),
 with the kernels compiled on the host (scripts/vcan-vm does that); most of it is Python importing hil
 under emulation.
