@@ -246,12 +246,12 @@ def test_screenshot_of_the_saved_recording(t1_run: Path) -> None:
 
 # -- a killed joint controller, a killed monitor -------------------------------------------------------------
 
-def _run_and_kill(stack_runner, tmp_path: Path, name: str, victim: str) -> tuple[int, Path]:
+def _run_and_kill(stack_runner, tmp_path: Path, name: str, victim: str, seconds: float = 1.5) -> tuple[int, Path]:
     from test_stack import shell_processes
 
     out = tmp_path / name
-    # Realtime: the run lasts its 1.5 s whatever the load on the machine, so the victim is still there.
-    config = stack_runner.config({"run.trajectory": "step", "trajectory.step_duration_s": 1.5}, out)
+    # Realtime: the run lasts its `seconds` whatever the load on the machine, so the victim is still there.
+    config = stack_runner.config({"run.trajectory": "step", "trajectory.step_duration_s": seconds}, out)
     with open(tmp_path / f"{name}.stdout.txt", "w") as log:
         proc = stack_runner.popen(stack_runner.args(config, out, mode="realtime", rerun="save"), stdout=log,
                                   stderr=subprocess.STDOUT, env=ENV)
@@ -264,8 +264,11 @@ def _run_and_kill(stack_runner, tmp_path: Path, name: str, victim: str) -> tuple
                 if ctrl_log.exists() and ctrl_log.read_text().count(" 020#") >= 50:
                     break
                 time.sleep(0.05)
-            pids = {args[1]: pid for pid, args in shell_processes(out).items()}
-            os.kill(pids[victim], signal.SIGKILL)
+            if victim == "launcher":  # a terminal's Ctrl-C: to the whole process group
+                os.killpg(proc.pid, signal.SIGINT)
+            else:
+                pids = {args[1]: pid for pid, args in shell_processes(out).items()}
+                os.kill(pids[victim], signal.SIGKILL)
             rc = proc.wait(timeout=90)
         finally:
             if proc.poll() is None:
@@ -288,6 +291,20 @@ def test_killed_joint_controller_leaves_a_readable_recording(stack_runner, tmp_p
     q1 = q1[np.isfinite(q1)]
     assert np.array_equal(scalars[f"/{lay.joint(1, 'position', 'measured')}"]["value"], q1)
     assert any("joint_3 died" in t for e, _, t in texts if e == f"/{lay.EVENTS_RUN}"), texts[-5:]
+
+
+def test_ctrl_c_leaves_a_valid_recording(stack_runner, tmp_path: Path) -> None:
+    # The launcher gives the nodes 3 s to finish before it stops them: a 4 s run is cut short.
+    rc, out = _run_and_kill(stack_runner, tmp_path, "interrupted", "launcher", seconds=4.0)
+    assert rc == 130, _diag(out)
+    rrd = out / session.RRD_FILE
+    verify(rrd)
+    scalars, texts, (recordings, blueprints) = read_rrd(rrd)
+    assert len(recordings) == 1 and len(blueprints) == 1
+    n = scalars[f"/{lay.joint(1, 'position', 'measured')}"]["cycle"].size
+    assert 50 <= n < 2001  # what ran before the nodes were stopped
+    assert any(t.startswith("exit 130: interrupted") for e, _, t in texts if e == f"/{lay.EVENTS_RUN}")
+    assert any(t.startswith("joint_1: ") and "lateness" in t for e, _, t in texts if e == f"/{lay.EVENTS_RUN}")
 
 
 def test_killed_monitor_is_repaired_into_a_valid_recording(stack_runner, tmp_path: Path) -> None:

@@ -33,6 +33,19 @@ def _run_events(summary: dict) -> list[tuple[int, str, str]]:
             continue
         level = "WARN" if kind in ("fault", "emcy") else "INFO"
         ev.append((int(e.get("cycle", 0)), level, f"supervisor {kind}: {e.get('text', '')}"))
+    end = max(int(summary.get("cycles") or 0), max((c for c, _, _ in ev), default=0))
+    for n in summary.get("nodes", []):  # each node's own account of its timing (percentiles only)
+        lat, exe = n.get("lateness_us") or {}, n.get("exec_us") or {}
+        if not lat and not exe:
+            continue
+
+        def us(d: dict, q: str) -> str:
+            return "-" if d.get(q) is None else f"{d[q]:.0f}"
+
+        ev.append((end, "INFO", f"{n.get('name')}: {n.get('cycles', '-')} cycles, lateness p50/p99/max "
+                                f"{us(lat, 'p50')}/{us(lat, 'p99')}/{us(lat, 'max')} us, execution "
+                                f"{us(exe, 'p50')}/{us(exe, 'p99')}/{us(exe, 'max')} us, "
+                                f"misses {n.get('misses', '-')}"))
     ex = summary.get("exit")
     if ex:
         last = max((c for c, _, _ in ev), default=0)
