@@ -70,6 +70,9 @@ def _simulate_rerun(args: argparse.Namespace, cfg: RunConfig, tr: object, out: P
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    from hil.viz.session import parse_mode
+
+    parse_mode(args.rerun)  # a bad --rerun fails here, before the stack's imports
     from hil.stack.launcher import run_stack
 
     cfg = _config(args)

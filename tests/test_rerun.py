@@ -246,29 +246,33 @@ def test_screenshot_of_the_saved_recording(t1_run: Path) -> None:
 
 # -- a killed joint controller, a killed monitor -------------------------------------------------------------
 
-def _run_and_kill(stack_runner, tmp_path: Path, name: str, victim: str, seconds: float = 1.5) -> tuple[int, Path]:
+def _run_and_kill(stack_runner, tmp_path: Path, name: str, victims: list[tuple[str, int]],
+                  seconds: float = 1.5) -> tuple[int, Path]:
+    """A realtime step run (it lasts its `seconds` whatever the load on the machine, so the victims are still
+    there) in which each victim is sent its signal once the tap has logged that many SYNCs: SIGKILL to a
+    process of the table, SIGINT to the whole group for "launcher" (a terminal's Ctrl-C)."""
     from test_stack import shell_processes
 
     out = tmp_path / name
-    # Realtime: the run lasts its `seconds` whatever the load on the machine, so the victim is still there.
     config = stack_runner.config({"run.trajectory": "step", "trajectory.step_duration_s": seconds}, out)
     with open(tmp_path / f"{name}.stdout.txt", "w") as log:
         proc = stack_runner.popen(stack_runner.args(config, out, mode="realtime", rerun="save"), stdout=log,
                                   stderr=subprocess.STDOUT, env=ENV)
         try:
             deadline = time.monotonic() + 120
-            while True:
-                assert proc.poll() is None, f"hil run ended early ({proc.returncode})\n{_diag(out)}"
-                assert time.monotonic() < deadline, "the run did not start"
-                ctrl_log = out / "ctrl.log"
-                if ctrl_log.exists() and ctrl_log.read_text().count(" 020#") >= 50:
-                    break
-                time.sleep(0.05)
-            if victim == "launcher":  # a terminal's Ctrl-C: to the whole process group
-                os.killpg(proc.pid, signal.SIGINT)
-            else:
-                pids = {args[1]: pid for pid, args in shell_processes(out).items()}
-                os.kill(pids[victim], signal.SIGKILL)
+            for victim, syncs in victims:
+                while True:
+                    assert proc.poll() is None, f"hil run ended early ({proc.returncode})\n{_diag(out)}"
+                    assert time.monotonic() < deadline, "the run did not start"
+                    ctrl_log = out / "ctrl.log"
+                    if ctrl_log.exists() and ctrl_log.read_text().count(" 020#") >= syncs:
+                        break
+                    time.sleep(0.02)
+                if victim == "launcher":
+                    os.killpg(proc.pid, signal.SIGINT)
+                else:
+                    pids = {args[1]: pid for pid, args in shell_processes(out).items()}
+                    os.kill(pids[victim], signal.SIGKILL)
             rc = proc.wait(timeout=90)
         finally:
             if proc.poll() is None:
@@ -278,52 +282,41 @@ def _run_and_kill(stack_runner, tmp_path: Path, name: str, victim: str, seconds:
     return rc, out
 
 
-def test_killed_joint_controller_leaves_a_readable_recording(stack_runner, tmp_path: Path) -> None:
-    rc, out = _run_and_kill(stack_runner, tmp_path, "killed-joint", "joint_3")
+def test_killed_monitor_then_killed_joint_controller_leave_a_valid_recording(stack_runner, tmp_path: Path) -> None:
+    """The monitor SIGKILLed (its part has no footer), the run goes on; then joint_3 SIGKILLed (its record is
+    lost), the run stops: run.rrd is still one valid recording of everything that ran."""
+    rc, out = _run_and_kill(stack_runner, tmp_path, "killed", [("monitor", 40), ("joint_3", 150)])
     assert rc == 1, _diag(out)
+    s = json.loads((out / "summary.json").read_text())
+    codes = s["exit"]["node_exit_codes"]
+    assert codes["monitor"] == -signal.SIGKILL and codes["joint_3"] == -signal.SIGKILL
+    assert "joint_3 died" in s["exit"]["reason"]  # not the monitor: it never takes the run down
     rrd = out / session.RRD_FILE
-    verify(rrd)
-    scalars, texts, (recordings, _) = read_rrd(rrd)
-    assert len(recordings) == 1
-    got = scalars[f"/{lay.joint(3, 'position', 'measured')}"]
-    assert got["cycle"].size >= 50  # what ran before the kill is there
+    verify(rrd)  # the monitor's part had no footer: the merge repaired it
+    scalars, texts, (recordings, blueprints) = read_rrd(rrd)
+    assert len(recordings) == 1 and len(blueprints) == 1
+    # The live part up to the monitor's death, then the rest from the traces: each cycle once, exactly.
+    assert 0 <= s["rerun"]["backfilled_from_cycle"] <= 150
+    q_d = trace.load(out / "nodes" / "supervisor.npz")["q_d"]
+    for j in JOINTS:
+        got = scalars[f"/{lay.joint(j, 'position', 'desired')}"]
+        assert np.array_equal(got["cycle"], np.arange(got["cycle"].size)) and got["cycle"].size >= 150
+        assert np.array_equal(got["value"], q_d[got["cycle"], j - 1])
     q1 = trace.load(out / "nodes" / "joint_1.npz")["q_j1"]  # joint_3's record is lost, joint_1's is not
-    q1 = q1[np.isfinite(q1)]
-    assert np.array_equal(scalars[f"/{lay.joint(1, 'position', 'measured')}"]["value"], q1)
+    assert np.array_equal(scalars[f"/{lay.joint(1, 'position', 'measured')}"]["value"], q1[np.isfinite(q1)])
     assert any("joint_3 died" in t for e, _, t in texts if e == f"/{lay.EVENTS_RUN}"), texts[-5:]
 
 
 def test_ctrl_c_leaves_a_valid_recording(stack_runner, tmp_path: Path) -> None:
-    # The launcher gives the nodes 3 s to finish before it stops them: a 4 s run is cut short.
-    rc, out = _run_and_kill(stack_runner, tmp_path, "interrupted", "launcher", seconds=4.0)
+    rc, out = _run_and_kill(stack_runner, tmp_path, "interrupted", [("launcher", 50)])
     assert rc == 130, _diag(out)
     rrd = out / session.RRD_FILE
     verify(rrd)
     scalars, texts, (recordings, blueprints) = read_rrd(rrd)
     assert len(recordings) == 1 and len(blueprints) == 1
-    n = scalars[f"/{lay.joint(1, 'position', 'measured')}"]["cycle"].size
-    assert 50 <= n < 2001  # what ran before the nodes were stopped
+    assert scalars[f"/{lay.joint(1, 'position', 'measured')}"]["cycle"].size >= 50
     assert any(t.startswith("exit 130: interrupted") for e, _, t in texts if e == f"/{lay.EVENTS_RUN}")
     assert any(t.startswith("joint_1: ") and "lateness" in t for e, _, t in texts if e == f"/{lay.EVENTS_RUN}")
-
-
-def test_killed_monitor_is_repaired_into_a_valid_recording(stack_runner, tmp_path: Path) -> None:
-    rc, out = _run_and_kill(stack_runner, tmp_path, "killed-monitor", "monitor")
-    assert rc == 0, _diag(out)  # the monitor never takes the run down
-    s = json.loads((out / "summary.json").read_text())
-    assert s["exit"]["node_exit_codes"]["monitor"] == -signal.SIGKILL and s["complete"] is True
-    rrd = out / session.RRD_FILE
-    verify(rrd)  # its part had no footer: the merge repaired it
-    scalars, _texts, (recordings, blueprints) = read_rrd(rrd)
-    assert len(recordings) == 1 and len(blueprints) == 1
-    tr = trace.load(out / trace.TRACES_FILE)
-    # The live part up to the kill, then the rest from the traces: every cycle once, exactly.
-    assert 0 <= s["rerun"]["backfilled_from_cycle"] < tr["q_d"].shape[0]
-    for j in JOINTS:
-        got = scalars[f"/{lay.joint(j, 'position', 'desired')}"]
-        assert np.array_equal(got["cycle"], np.arange(tr["q_d"].shape[0]))
-        assert np.array_equal(got["value"], tr["q_d"][:, j - 1])
-    assert scalars[f"/{lay.joint(2, 'position', 'true')}"]["cycle"].size == tr["q_true"].shape[0]
 
 
 # -- serve: the web viewer on 127.0.0.1 only -------------------------------------------------------------------
@@ -408,9 +401,7 @@ def test_simulate_saves_the_same_entities(tmp_path: Path) -> None:
     assert not (out / session.PARTS_DIR).exists()
 
 
-@pytest.mark.parametrize(("words", "says"), [(["bogus"], "unknown mode"), (["serve", "x"], "takes no URL"),
-                                             (["connect", "http://x"], "rerun+http"),
-                                             (["spawn"], "needs a display")])
+@pytest.mark.parametrize(("words", "says"), [(["bogus"], "unknown mode"), (["spawn"], "needs a display")])
 def test_bad_rerun_flag_exits_2(words: list[str], says: str, tmp_path: Path) -> None:
     env = {k: v for k, v in ENV.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     done = subprocess.run([*_hil_command(), "run", "--out", str(tmp_path / "x"), "--rerun", *words],

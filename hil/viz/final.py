@@ -131,8 +131,13 @@ def finish_stack(cfg: Any, out: Path, plan: Plan, summary: dict) -> dict:
                 signals.log_static(rec, str(arm.urdf_path), arm.n)
             info["backfilled_from_cycle"] = k_from
         signals.log_arrays(rec, arrays, 0, N + 1, T, arm, keys=keys)
-        if k_from <= N:
-            signals.log_arrays(rec, arrays, k_from, N + 1, T, arm, tree=tree, keys=signals.BUS_KEYS)
+        # Up to the last cycle computed, not the whole plan: a run stopped early ran fewer cycles.
+        ran = N
+        if "u" in arrays:
+            done = np.flatnonzero(np.isfinite(arrays["u"]).any(axis=1))
+            ran = int(done[-1]) + 1 if done.size else 0
+        if k_from < ran:
+            signals.log_arrays(rec, arrays, k_from, ran, T, arm, tree=tree, keys=signals.BUS_KEYS)
         signals.log_text(rec, lay.EVENTS_RUN, _run_events(summary), T)
     finally:
         close_stream(rec)
