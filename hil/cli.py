@@ -23,6 +23,19 @@ def _config(args: argparse.Namespace) -> RunConfig:
     return cfg.with_overrides(run=run) if run else cfg
 
 
+def _split_rerun(args: argparse.Namespace) -> None:
+    """`--rerun MODE [URL]` takes up to two words; a word after them (or a connect "URL" that is no URL) is
+    the config, as in `hil run --rerun serve configs/default.toml`."""
+    words = list(getattr(args, "rerun", None) or [])
+    if not words or getattr(args, "config", None) is not None:
+        return
+    keep = 1
+    if words[0] == "connect" and len(words) > 1 and words[1].startswith(("rerun://", "rerun+http")):
+        keep = 2
+    if len(words) == keep + 1:
+        args.config, args.rerun = words[keep], words[:keep]
+
+
 def _write_json(path: Path, obj: object) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(obj, indent=2) + "\n")
@@ -30,6 +43,7 @@ def _write_json(path: Path, obj: object) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    _split_rerun(args)
     from hil.report import print_summary
     from hil.sim import trace
     from hil.sim.reference import simulate
@@ -70,6 +84,7 @@ def _simulate_rerun(args: argparse.Namespace, cfg: RunConfig, tr: object, out: P
 
 
 def cmd_run(args: argparse.Namespace) -> int:
+    _split_rerun(args)
     from hil.viz.session import parse_mode
 
     parse_mode(args.rerun)  # a bad --rerun fails here, before the stack's imports

@@ -119,3 +119,19 @@ def test_bench_rerun_figures_on_canned_runs() -> None:
     assert f["rerun_lockstep_slowdown"].met is False and f["rerun_lockstep_rtf"].met is False
     f = {x.key: x for x in loop.rerun_figures(rt, ls, None, None, 2)}
     assert f["rerun_realtime_miss_rate"].met is False  # not run: not met
+
+
+def test_rerun_flag_before_the_config() -> None:
+    from hil.cli import _split_rerun, parser
+
+    for argv, config, words in (
+        (["run", "--rerun", "serve", "c.toml"], "c.toml", ["serve"]),
+        (["run", "c.toml", "--rerun", "serve"], "c.toml", ["serve"]),
+        (["run", "--rerun", "connect", "rerun+http://127.0.0.1:1/proxy", "c.toml"], "c.toml",
+         ["connect", "rerun+http://127.0.0.1:1/proxy"]),
+        (["run", "--rerun", "connect", "c.toml"], "c.toml", ["connect"]),
+        (["simulate", "--out", "d", "--rerun", "off"], None, ["off"]),
+    ):
+        a = parser().parse_args(argv)
+        _split_rerun(a)
+        assert (a.config, a.rerun) == (config, words), argv
