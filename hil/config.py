@@ -126,6 +126,27 @@ class PlantSection(_Strict):
         return v
 
 
+class SafetySection(_Strict):
+    """What the control computer does when things go wrong (docs/faults.md)."""
+
+    # A joint controller that gets no valid torque for this many consecutive cycles (0.2 s at 2 ms: more
+    # than the host stalls a shared VM for, see measured-here.md) goes to its safe
+    # state and stays there (latched, as a drive does until it is reset), and reports it (EMCY).
+    watchdog_cycles: int = Field(100, ge=1, le=100_000)
+    # "hold": a PD on its own encoder holding the position it had; "zero": no torque.
+    safe_state: Literal["hold", "zero"] = "hold"
+    # The supervisor stops the run (e-stop, FAULT) when a joint's following error |q_d - q| passes this.
+    following_error_rad: PerJoint = Field(default_factory=lambda: [1.0] * 6)
+
+    @field_validator("following_error_rad")
+    @classmethod
+    def _positive(cls, v: PerJoint) -> PerJoint:
+        for x in v:
+            if not (math.isfinite(x) and x > 0):
+                raise ValueError(f"{x} must be finite and > 0")
+        return v
+
+
 class TimingSection(_Strict):
     # The coprocessor's compute time. "modeled": dynamics_compute_us (plus jitter); lockstep puts it
     # on its virtual timeline, realtime holds the torques until it has passed (a slow Marinc).
@@ -250,6 +271,7 @@ class RunConfig(_Strict):
     controller: ControllerSection = ControllerSection()
     plant: PlantSection = PlantSection()
     timing: TimingSection = TimingSection()
+    safety: SafetySection = SafetySection()
     bus: BusSection = BusSection()
     sim: SimSection = SimSection()
     # `[[faults]]`: faults injected into the run (docs/faults.md).
@@ -380,6 +402,7 @@ def check_per_joint(cfg: RunConfig, n: int, J: list[float] | None = None) -> Non
         ("plant", ("mass_error", "inertia_error", "viscous_nms", "coulomb_nm", "mode_hz", "mode_damping")),
         ("controller", ("kp", "kv")),
         ("trajectory", ("complex_amplitude_rad",)),
+        ("safety", ("following_error_rad",)),
     ):
         sec = getattr(cfg, sec_name)
         for key in keys:

@@ -60,6 +60,14 @@ def fault_record(cfg: RunConfig, arrays: dict[str, np.ndarray]) -> list[dict]:
     n = int(arrays["q_d"].shape[0])
     miss = arrays.get("miss")
     rows = miss.any(axis=1) if miss is not None else np.zeros(n, dtype=bool)
+    ran = int(np.isfinite(arrays["u"]).any(axis=1).sum()) if "u" in arrays else n
+    safe = arrays.get("safe")
+    safe_at = {}
+    if safe is not None:
+        for j in range(safe.shape[1]):
+            hit = np.flatnonzero(safe[:, j])
+            if hit.size:
+                safe_at[f"joint_{j + 1}"] = int(hit[0])
     out = []
     for i, f in enumerate(cfg.faults):
         first, last = f.window(cfg.run.period_s, n)
@@ -71,6 +79,9 @@ def fault_record(cfg: RunConfig, arrays: dict[str, np.ndarray]) -> list[dict]:
                "misses": int(hit.size), "detected_cycle": detected,
                "detection_latency_cycles": None if detected is None else detected - first,
                "detected_by": "joint controllers' deadline (EMCY 'deadline missed')" if detected is not None else None}
+        # The reactions: joint controllers latched in their safe state (watchdog), and the run's end.
+        rec["safe_state_cycle"] = {jn: c for jn, c in safe_at.items() if c >= first} or None
+        rec["stopped_at_cycle"] = ran - 1 if ran < n and ran - 1 >= first else None
         if cfg.run.mode == "realtime":
             rec["injected"] = False
             rec["acts_on"] = "nothing in realtime: the UDP bus has no bandwidth to take"

@@ -51,7 +51,10 @@ def test_a_frame_waits_for_the_bus_to_go_idle() -> None:
 
 def _cfg(tmp_path: Path, faults: str, seed: int = 0) -> Path:
     p = tmp_path / f"faults{seed}.toml"
-    p.write_text(f'[run]\ntrajectory = "step"\nseed = {seed}\n[trajectory]\nstep_duration_s = 0.4\n{faults}')
+    # The joint controllers' watchdog is set out of reach here: these tests are about the timing
+    # model; test_faults_safety.py is about the reactions.
+    p.write_text(f'[run]\ntrajectory = "step"\nseed = {seed}\n[trajectory]\nstep_duration_s = 0.4\n'
+                 f'[safety]\nwatchdog_cycles = 100000\n{faults}')
     return p
 
 

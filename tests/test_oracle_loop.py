@@ -86,9 +86,15 @@ TOL_Q = {"q_true": 3e-7, "qd_true": 1e-4}
 FEW_COUNTS = 3
 
 
+def loop_only() -> RunConfig:
+    """The default config with the safety layer's reactions out of reach (watchdog, following-error
+    e-stop): the oracle is the control loop alone, and several schemes here are meant to lag far."""
+    return load_config().with_overrides(safety={"watchdog_cycles": 100_000, "following_error_rad": [100.0] * 6})
+
+
 @pytest.fixture(scope="module")
 def base() -> RunConfig:
-    return load_config()
+    return loop_only()
 
 
 def ideal(base: RunConfig, plant: dict | None = None, **sections: dict) -> RunConfig:
@@ -173,7 +179,7 @@ def _options(base: RunConfig) -> dict[str, tuple[RunConfig, int | None, bool]]:
     }
 
 
-OPTIONS = tuple(_options(load_config()))
+OPTIONS = tuple(_options(loop_only()))
 
 
 @pytest.mark.parametrize("option", OPTIONS)

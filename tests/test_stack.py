@@ -384,8 +384,11 @@ def test_ctrl_c_takes_the_stack_down_and_keeps_the_record(stack_runner, tmp_path
 def test_hung_joint_controller_faults_the_run(stack_runner, tmp_path: Path) -> None:
     # SIGSTOP: the process lives but goes silent. The supervisor notices the missing heartbeats,
     # stops the run as FAULT and exits 1; the launcher escalates SIGTERM -> SIGKILL on the hung node.
-    rc, out, s = signal_joint_mid_run(stack_runner, tmp_path, "hung", {"timing.heartbeat_timeout_s": 1.5},
-                                      "joint_2", signal.SIGSTOP)
+    # The other controllers' watchdogs (no torque without joint_2's state) and the following-error
+    # e-stop (the arm drifts meanwhile) are set out of reach: this test is about the heartbeat.
+    rc, out, s = signal_joint_mid_run(stack_runner, tmp_path, "hung", {
+        "timing.heartbeat_timeout_s": 1.5, "safety.watchdog_cycles": 100000,
+        "safety.following_error_rad": [6.0] * 6}, "joint_2", signal.SIGSTOP)
     assert rc == 1, _diag(out)
     assert "fault" in s["exit"]["reason"]
     faults = [e["text"] for e in s["events"] if e["kind"] == "fault"]
@@ -398,21 +401,15 @@ def test_hung_joint_controller_faults_the_run(stack_runner, tmp_path: Path) -> N
 
 
 def test_failed_start_exits_3_and_leaves_nothing(stack_runner, tmp_path: Path) -> None:
-    # The plant hangs (SIGSTOP) as soon as it is spawned, before it opens a bus: no joint controller
-    # ever reads an encoder, so none reports READY and the supervisor gives up after start_timeout_s.
+    # The plant hangs (SIGSTOP) as soon as it is forked, before it opens a bus (HIL_STOP_AT_BOOT): no
+    # joint controller ever reads an encoder, so none reports READY and the supervisor gives up after
+    # start_timeout_s.
     out = tmp_path / "nostart"
     config = stack_runner.config({**STEP, "trajectory.step_duration_s": 0.2, "timing.start_timeout_s": 2.0}, out)
     with open(tmp_path / "nostart.stdout.txt", "w") as log:
-        proc = stack_runner.popen(stack_runner.args(config, out), stdout=log, stderr=subprocess.STDOUT)
+        proc = stack_runner.popen(stack_runner.args(config, out), stdout=log, stderr=subprocess.STDOUT,
+                                  env={**os.environ, "HIL_STOP_AT_BOOT": "plant"})
         try:
-            deadline = time.monotonic() + 60
-            while True:
-                plant = [pid for pid, args in shell_processes(out).items() if "plant" in args]
-                if plant:
-                    os.kill(plant[0], signal.SIGSTOP)
-                    break
-                assert proc.poll() is None and time.monotonic() < deadline, _diag(out)
-                time.sleep(0.005)
             rc = proc.wait(timeout=90)
         finally:
             if proc.poll() is None:
@@ -470,15 +467,21 @@ def test_encoder_noise_keeps_lockstep_equal_to_the_reference(stack_runner, tmp_p
 
 
 def test_a_babbling_node_in_lockstep_equals_the_reference(stack_runner, tmp_path: Path) -> None:
-    # The CAN timing model is part of the coprocessor's virtual timeline: the stack's deadline misses
-    # under a babbling node are the reference's, cycle for cycle.
+    # The CAN timing model is part of the coprocessor's virtual timeline: under a babbling node the
+    # stack misses the deadlines the reference misses, its joint controllers' watchdogs latch their
+    # safe state in the same cycle, and the supervisor stops the run where the reference does.
     out = tmp_path / "babble"
     babble = [{"kind": "babble", "node": "joint_3", "at_cycle": 30, "cycles": 20, "every_us": 100.0}]
-    rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.2, "faults": babble}, out)
-    assert rc == 0, _diag(out)
+    rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.2, "faults": babble,
+                          "safety.watchdog_cycles": 5}, out)
+    assert rc == 1 and s["exit"]["status"] == 1 and "fault" in s["exit"]["reason"], _diag(out)
     got = assert_equals_reference(out)
-    assert np.flatnonzero(got["miss"].any(axis=1)).tolist() == list(range(30, 50))
+    assert np.flatnonzero(got["miss"].any(axis=1)).tolist() == list(range(30, 35))
+    assert np.flatnonzero(got["safe"].all(axis=1)).tolist() == [34, 35]  # latched at 34; 35 ran to its end
     (rec,) = s["faults"]
     assert rec["detected_cycle"] == 30 and rec["detection_latency_cycles"] == 0
-    emcy = [sig for _, sig in of(decoded(out)["ctrl"], "EMCY_JOINT_1") if sig["code"] == 1]
-    assert [sig["cycle"] for sig in emcy] == [30]  # the miss streak announced once, where it began
+    assert rec["safe_state_cycle"] == {f"joint_{j}": 34 for j in range(1, 7)} and rec["stopped_at_cycle"] == 35
+    ctrl = decoded(out)["ctrl"]
+    emcy = [sig for _, sig in of(ctrl, "EMCY_JOINT_1")]
+    assert [(sig["code"], sig["cycle"]) for sig in emcy] == [(1, 30), (2, 34)]  # miss streak, then safe state
+    assert of(ctrl, "RUN_CONTROL")[-2][1]["command"] == 3  # STOP, then SHUTDOWN

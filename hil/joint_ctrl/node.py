@@ -21,7 +21,7 @@ from hil.config import RunConfig
 from hil.control.laws import commanded_acceleration, parse_scheme
 from hil.node import NEVER, Frame, NodeBase, unwrap16
 
-EMCY_NONE, EMCY_DEADLINE_MISS = 0, 1
+EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE = 0, 1, 2
 MAILBOX_RETRY_S = 0.0002
 
 
@@ -75,6 +75,11 @@ class JointCtrl(NodeBase):
         self.retry_due = NEVER  # lockstep: when to look for a late setpoint again
         self.deferred_sync: tuple[int, float] | None = None
         self.streak = 0  # consecutive cycles missed
+        self.watchdog = cfg.safety.watchdog_cycles
+        self.safe_kind = cfg.safety.safe_state
+        self.safe = False  # latched once the watchdog fired
+        self.safe_cycle = -1
+        self.q_hold = 0.0
         self.u = 0.0
         self.last_code = 0.0
         n = n_cycles
@@ -85,6 +90,7 @@ class JointCtrl(NodeBase):
             "u": np.full(n, np.nan),
             "code": np.full(n, np.nan),
             "miss": np.zeros(n, dtype=np.int8),
+            "safe": np.zeros(n, dtype=np.int8),
         }
 
     # -- frames -------------------------------------------------------------
@@ -183,7 +189,9 @@ class JointCtrl(NodeBase):
             tr = self.tr
             tr["enc"][k], tr["q"][k], tr["qd_est"][k], tr["u"][k] = self.enc, q, self.qd_est, self.u
         out: list[Frame] = [self._State(cycle=k & 0xFFFF, enc_count=self.enc, qd_est=self.qd_est, u=self.u)]
-        if self.scheme.uses_dynamics:
+        if self.safe:
+            out.append(self._write_dac(k, self._safe_code(q)))
+        elif self.scheme.uses_dynamics:
             self.waiting = True
         else:
             out.append(self._write_dac(k, self._ijc_code()))
@@ -201,6 +209,8 @@ class JointCtrl(NodeBase):
 
     def _on_torque(self, f: Frame, now: float) -> list[Frame]:
         k = unwrap16(f.cycle, max(self.cycle, 0))
+        if self.safe:
+            return []  # latched in its safe state: the coprocessor's torques are not used any more
         if not self.waiting or k != self.cycle:
             self.timing.late_frames += 1  # after its deadline was handled, or for another cycle
             return []
@@ -234,10 +244,30 @@ class JointCtrl(NodeBase):
         else:
             code = 0.0
         self.streak += 1
-        out = [self._write_dac(k, code)]
+        if self.streak >= self.watchdog and not self.safe:
+            # The watchdog: no valid torque for too long. From now on the controller writes its
+            # safe state itself, whatever the coprocessor sends, and says so once.
+            self.safe, self.safe_cycle = True, k
+            self.q_hold = encoder_angle(self.enc, self.cpr)
+            out = [self._write_dac(k, self._safe_code(self.q_hold)),
+                   self.emcy(EMCY_SAFE_STATE, k, self.j + 1, min(self.streak, 255))]
+        else:
+            out = [self._write_dac(k, code)]
         if self.streak == 1:
             out.append(self.emcy(EMCY_DEADLINE_MISS, k, self.j + 1))
         return out
 
+    def _safe_code(self, q: float) -> float:
+        """The safe state's DAC code: none, or a PD holding where the watchdog found the joint."""
+        if self.safe_kind == "zero":
+            return 0.0
+        return dac_code(self.J * (self.kp * (self.q_hold - q) - self.kv * self.qd_est), self.fs, self.bits,
+                        self.quantize)
+
     def traces(self) -> dict[str, np.ndarray]:
+        if self.safe_cycle >= 0:
+            self.tr["safe"][self.safe_cycle:self.cycle + 1] = 1
         return {f"{key}_j{self.j + 1}": v for key, v in self.tr.items()}
+
+    def report(self) -> dict:
+        return {"safe_state_cycle": self.safe_cycle if self.safe else None}

@@ -75,7 +75,7 @@ def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec
     n_cycles = traj.n_steps
     codec = codec or default_codec()
     if role == "supervisor":
-        return Supervisor(cfg, traj, node_names(arm.n), codec)
+        return Supervisor(cfg, traj, node_names(arm.n), codec, [int(c) for c in arm.encoder_counts])
     if role == "dynamics":
         return Dynamics(cfg, arm, n_cycles, make_timeline(cfg, arm.n, codec, n_cycles), codec)
     if role == "plant":

@@ -22,6 +22,7 @@ class Trace:
     arrays: dict[str, np.ndarray]
     nodes: dict[str, dict]
     bus_load: dict[str, dict]
+    events: list[dict] | None = None  # the supervisor's: run states, faults, EMCY
 
     def __getitem__(self, key: str) -> np.ndarray:
         return self.arrays[key]
@@ -42,6 +43,7 @@ class Trace:
             "deadline": trace.deadline_summary(self.arrays, cfg.timing.deadline_us, scheme.uses_dynamics),
             "bus": self.bus_load,
             **({"faults": fault_record(cfg, self.arrays)} if cfg.faults else {}),
+            **({"events": self.events} if self.events is not None else {}),
         }
 
 
@@ -61,4 +63,4 @@ def simulate(cfg: RunConfig) -> Trace:
     arrays = trace.merge([nodes[r].traces() for r in names])
     load = {b: {"mean": ld.mean, "p99": ld.p99, "max": ld.max, "bitrate": buses[b].bitrate,
                 "data_bitrate": buses[b].data_bitrate if buses[b].fd else None} for b, ld in eng.load.items()}
-    return Trace(cfg, arrays, {r: nodes[r].stats() for r in names}, load)
+    return Trace(cfg, arrays, {r: {**nodes[r].stats(), **nodes[r].report()} for r in names}, load, sup.events)

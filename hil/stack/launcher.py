@@ -36,6 +36,7 @@ from hil.stack.tap import BUS_LOAD_FILE, TAP_FILE
 
 EXIT_OK, EXIT_NODE_DIED, EXIT_START_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 130
 GRACE_S = 3.0
+TAP_DRAIN_S = 30.0
 FINISH_S = 120.0  # the end of the Rerun recording (hil.viz.finisher), at most
 TAP_READY_S = 10.0
 _PR_SET_PDEATHSIG = 1
@@ -171,7 +172,9 @@ class Stack:
                     except ProcessLookupError:
                         pass
                 for p in alive:
-                    p.join(GRACE_S)
+                    # The tap, told to stop, first logs what its sockets still hold: on slow storage
+                    # (the VM's file share) that takes longer than a node's grace.
+                    p.join(TAP_DRAIN_S if group is not nodes and sig == signal.SIGTERM else GRACE_S)
         return {n: p.exitcode for n, p in self.procs.items()}
 
 

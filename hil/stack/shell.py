@@ -322,6 +322,10 @@ class Shell:
         for b, bus in self.buses.items():
             st = getattr(bus, "stats", None)
             rec = {k: getattr(st, k) for k in st.__dataclass_fields__} if st is not None else {}
+            # Which interface this bus is on (what `interface = "auto"` picked), and where.
+            rec["interface"] = "socketcan" if type(bus).__name__ == "SocketcanBus" else (
+                "udp_loopback" if type(bus).__name__ == "LoopbackMulticastBus" else type(bus).__name__)
+            rec["channel"] = str(getattr(bus, "channel", None) or getattr(bus, "channel_info", ""))
             p = self.ports.get(b)
             if p is not None:  # frames that went by the fast path, beside the bus's own counts
                 rec.update(fast_path=True, fast_sent=p.sent, fast_received=p.received, fast_dropped=p.dropped)
@@ -354,6 +358,9 @@ def run_node(role: str, cfg: RunConfig, out: Path | None, sched: dict | None = N
     from hil.stack.launcher import check_stack_config
 
     check_stack_config(cfg)
+    if os.environ.get("HIL_STOP_AT_BOOT") == role:
+        # A node that hangs before it opens a bus (to attach a debugger; the failed-start test).
+        os.kill(os.getpid(), signal.SIGSTOP)
     if sched is None:
         from hil.stack.processes import by_name
         from hil.stack.sched import apply_scheduling

@@ -30,6 +30,7 @@ BUS_LOAD_FILE = "bus_load.npz"
 TAP_FILE = "bus_tap.json"
 BUSES = ("ctrl", "wiring")
 POLL_S = 0.005
+BATCH = 256
 # Its sockets hold about 4000 cycles' frames: seconds of starvation lose nothing (root: SO_RCVBUFFORCE).
 RCVBUF_BYTES = 64 * 1024 * 1024
 
@@ -78,8 +79,10 @@ class BusTap:
                 # Polled, not woken: a tap waiting in select would be woken by every frame, and
                 # each such wake-up costs the frame's sender as much as the tap.
                 time.sleep(POLL_S)
+                # The buses in turns, a batch each, so that a busy one cannot keep the other waiting.
+                while sum(self._drain(b, BATCH) for b in BUSES):
+                    pass
                 for b in BUSES:
-                    self._drain(b)
                     flush_log(self.writers[b])
             for b in BUSES:  # what came in after the last look
                 self._drain(b)
@@ -87,10 +90,13 @@ class BusTap:
             self.close()
         return 0
 
-    def _drain(self, b: str) -> None:
+    def _drain(self, b: str, most: int | None = None) -> int:
+        """Log what bus b has queued, at most `most` frames; how many were logged."""
         bus, writer, load = self.buses[b], self.writers[b], self.load[b]
         codec, marker = self.codec, self.marker[b]
-        while (msg := bus.recv(0.0)) is not None:
+        n = 0
+        while (most is None or n < most) and (msg := bus.recv(0.0)) is not None:
+            n += 1
             self.frames[b] += 1
             writer(msg)
             fid = msg.arbitration_id
@@ -115,6 +121,7 @@ class BusTap:
                     load.reset_cycle()  # boot traffic before the first cycle
                     self.opened[b] = True
             load.add(msg)
+        return n
 
     def close(self) -> None:
         summary = {}

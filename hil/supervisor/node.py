@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from hil.arm.drive import encoder_angle
 from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
@@ -27,12 +28,14 @@ SETPOINT_PHASE = 0.6  # realtime: setpoints go out at 60 % of the period, after 
 START_DELAY_S = 0.02  # realtime: cycle 0 starts this long after START, once every node has it
 STATS_WAIT_S = 2.0  # after the run: how long to wait for every node's STATS before SHUTDOWN
 STATS_POLL_S = 0.005
-EMCY_TEXT = {1: "deadline missed"}
+EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state"}
+EMCY_SAFE_STATE = 2
 MAX_EVENTS = 10_000
 
 
 class Supervisor(NodeBase):
-    def __init__(self, cfg: RunConfig, traj: Trajectory, nodes: list[str], codec: Codec) -> None:
+    def __init__(self, cfg: RunConfig, traj: Trajectory, nodes: list[str], codec: Codec,
+                 encoder_counts: list[int] | None = None) -> None:
         super().__init__("supervisor", traj.n_steps, codec)
         self.traj = traj
         self.n = traj.n_joints
@@ -57,11 +60,15 @@ class Supervisor(NodeBase):
         self.stats_in: dict[str, dict[str, float]] = {}
         self.events: list[dict] = []
         self.failure: str | None = None
+        self.estop: tuple[int, str] | None = None  # lockstep: (the cycle to stop after, why)
         by_label = {dbc_label(p): p for p in self.peers}
         self.hb_names = {f"HEARTBEAT_{lbl}": p for lbl, p in by_label.items()}
         self.stats_names = {f"STATS_{lbl}": p for lbl, p in by_label.items()}
         self.emcy_names = {f"EMCY_{lbl}": p for lbl, p in by_label.items()}
         self.state_names = {f"JOINT_STATE_J{j}": j - 1 for j in range(1, self.n + 1)}
+        # The e-stop on following error: each joint's reported count against the setpoint of its cycle.
+        self.cpr = [int(c) for c in (encoder_counts or [65536] * self.n)]
+        self.e_max = [float(x) for x in cfg.safety.following_error_rad]
         self.handlers = {
             **dict.fromkeys(self.hb_names, self.on_heartbeat),
             **dict.fromkeys(self.stats_names, self.on_stats),
@@ -77,7 +84,10 @@ class Supervisor(NodeBase):
             if self.uses_dynamics:
                 self.handlers["TORQUE_CMD"] = self.on_state
                 self.mailbox |= frozenset(self.state_names)
-        # In realtime it is timed by its clock alone and takes none of the cycle's traffic.
+        else:
+            # Timed by its clock alone: the joint states only feed the following-error check.
+            self.handlers.update(dict.fromkeys(self.state_names, self.on_state))
+            self.mailbox |= frozenset(self.state_names)
         self._Sync = codec.frame("SYNC")
         self._RunControl = codec.frame("RUN_CONTROL")
         self._Setpoint = [codec.frame(f"SETPOINT_J{j}") for j in range(1, self.n + 1)]
@@ -219,12 +229,23 @@ class Supervisor(NodeBase):
 
     # -- frames -----------------------------------------------------------------
     def on_state(self, f: Frame, now: float) -> list[Frame]:
-        """Lockstep barrier: a JOINT_STATE or the TORQUE_CMD of the current cycle."""
+        """A JOINT_STATE (the following-error check) or the TORQUE_CMD; in lockstep the barrier."""
         if self.state != "RUN" or self.finished:
             return []
+        j = self.state_names.get(f.NAME)
+        if j is not None:
+            k = unwrap16(f.cycle, max(self.cycle, 0))
+            if 0 <= k < self.n_cycles:
+                e = self._q[k][j] - encoder_angle(float(f.enc_count), self.cpr[j])
+                if abs(e) > self.e_max[j]:
+                    self.event(now, "fault", f"joint_{j + 1}: following error {e:+.4f} rad at cycle {k} "
+                                             f"(limit {self.e_max[j]:g} rad): e-stop")
+                    return self.stop(now, reason=f"joint_{j + 1} following error")
+            if self.realtime:
+                return []
         if unwrap16(f.cycle, max(self.cycle, 0)) != self.cycle:
             return []
-        self.seen[self.state_names.get(f.NAME, self.n)] = True
+        self.seen[self.n if j is None else j] = True
         if not self.seen.all():
             return []
         self.timing.record(self.cycle, 0.0, 0.0)
@@ -232,6 +253,8 @@ class Supervisor(NodeBase):
         if self.cycle + 1 >= self.n_cycles:
             self.cycle += 1
             return self.stop(now)
+        if self.estop is not None and self.cycle >= self.estop[0]:
+            return self.stop(now, reason=self.estop[1])
         lost = self._heartbeats_lost(now)
         return lost or self._release(self.cycle + 1, now)
 
@@ -255,6 +278,15 @@ class Supervisor(NodeBase):
         if len(self.events) < MAX_EVENTS:
             self.events.append({"cycle": f.cycle, "t": f.cycle * self.T, "wall": now, "kind": "emcy",
                                 "text": f"{peer}: {what}", "code": f.code, "joint": f.joint})
+        if f.code == EMCY_SAFE_STATE and self.state == "RUN" and not self.finished:
+            # A joint in its safe state no longer follows the trajectory: stop the run (e-stop). In
+            # lockstep at the end of the cycle after the EMCY's, whenever this process happens to read
+            # it, so that the stack stops where the reference does; in realtime at once.
+            self.event(now, "fault", f"{peer}: in its safe state since cycle {f.cycle}")
+            if self.realtime:
+                return self.stop(now, reason=f"{peer} safe state")
+            if self.estop is None or f.cycle + 1 < self.estop[0]:
+                self.estop = (f.cycle + 1, f"{peer} safe state")
         return []
 
     def report(self) -> dict:
