@@ -12,7 +12,11 @@ the bench can run beside another `hil run`:
 * lockstep, with the bus tap logging: the run phase's real-time factor, the start-up (launch to the
   supervisor's START) and the whole run's wall time as a user sees it;
 * with `--load`, realtime again beside a CPU hog of the bench's own (one busy loop per CPU at nice 0,
-  killed after the run whatever happens): how the scheduling degrades. No target.
+  killed after the run whatever happens): how the scheduling degrades. No target;
+* with `--rerun`, realtime and lockstep again with the Rerun recording on (`hil run --rerun save`: the
+  monitor process and DIR/run.rrd; the other runs are `--rerun off`), each judged against its run with
+  Rerun off in this bench (RERUN_TARGETS, `rerun_` keys): misses within +0.5 points, the stack's CPU
+  (the monitor's included) within +10 % of the machine, lockstep at most 1.3x slower.
 
 Per node (and the bus tap) it shows where the time goes: wake lateness (frame arrival to handling),
 execution time, lateness, CPU per cycle in the run phase, and the scheduling each process got.
