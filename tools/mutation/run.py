@@ -87,8 +87,9 @@ disable_mutation_types = {q(DISABLED)}
 pytest_add_cli_args = ["-p", "mutmut_harness", "-p", "no:cacheprovider", "-m", "not stack"]
 pytest_add_cli_args_test_selection = {q(tests_in(work))}
 use_git_change_detection = false
-# a mutant's wall-clock limit is timeout_multiplier x (its tests' time in the stats run + 1 s)
-timeout_multiplier = 3.0
+# a mutant's wall-clock limit is timeout_multiplier x (its tests' call time in the stats run + 1 s); the
+# fixtures' time (simulations, the `hil simulate` subprocesses) is not in it, so it must be generous
+timeout_multiplier = 10.0
 """
 
 
@@ -168,7 +169,8 @@ def cmd_mutmut(a: argparse.Namespace) -> None:
     if a.match:
         names = [n for n in names if any(fnmatch.fnmatch(n, p) for p in a.match)]
     if a.unfinished:  # only those without a kill yet: unchecked, survived, no tests
-        done = {k for st in results(work, a.sample).values() for k, v in st.items() if v["now"] in KILLED}
+        res = results(work, a.sample)
+        done = {k for st in res.values() for k, v in st.items() if v["now"] in ("killed", "segfault")}
         names = [n for n in names if n not in done]
     print(f"{len(names)} mutants (sample 1 in {a.sample})", flush=True)
     (work / "_hits").mkdir(exist_ok=True)
@@ -303,6 +305,61 @@ def run_tests(w: Path, tests: list[str], cache: Path, timeout: float) -> int:
         return -9
 
 
+# -- survivors against tests written since the run ----------------------------------------------------
+
+def cmd_recheck(a: argparse.Namespace) -> None:
+    """Run each surviving mutant against `--tests` only (the holes' tests, written after the run),
+    without mutmut's machinery: in a copy of mutants/ (the trampolined source) with MUTANT_UNDER_TEST
+    set, which the trampolines read at import. physics.py's survivors are written into a worker tree."""
+    work = Path(a.work)
+    res = results(work, a.sample)
+    names = a.only or sorted(k for st in res.values() for k, v in st.items() if v["now"] in ("survived", "no tests"))
+    tree = work / "_recheck"
+    if tree.exists():
+        shutil.rmtree(tree)
+    shutil.copytree(work / "mutants", tree, ignore=shutil.ignore_patterns("*.meta", "*.spans", "mutmut-*"))
+    for t in a.tests:
+        shutil.copy(ROOT / t, tree / t)
+    phys = {m[0]: m[1] for m in physics_mutants(work)} if any(n.startswith("hil.plant.physics.") for n in names) else {}
+    out_path = work / "_recheck.json"
+    done = json.loads(out_path.read_text()) if out_path.exists() else {}
+    cache = Path(a.cache)
+
+    def one(name: str) -> None:
+        w = tree
+        env = env_for(work, cache)
+        env["MUTANT_UNDER_TEST"] = name
+        env["MUTATION_KILLS_DIR"] = str(work / "_recheck_kills")
+        if name in phys:  # a fresh tree with the mutated kernel (numba recompiles it)
+            w = work / "_phys" / f"re_{name.rsplit('_', 1)[1]}"
+            if w.exists():
+                shutil.rmtree(w)
+            w.mkdir(parents=True)
+            for part in ("hil", "tests", "configs", "pyproject.toml"):
+                (shutil.copytree if (work / part).is_dir() else shutil.copy)(work / part, w / part)
+            for t in a.tests:
+                shutil.copy(ROOT / t, w / t)
+            (w / PHYSICS).write_text(phys[name])
+            env["NUMBA_CACHE_DIR"] = str(w / "_numba")
+        env["PYTHONPATH"] = f"{work / '_harness'}:{w}"
+        t0 = time.time()
+        p = subprocess.run([str(NETNS), str(PY), "-m", "pytest", "-x", "-q", "-p", "mutmut_harness", "-p",
+                            "no:cacheprovider", *a.tests], cwd=w, env=env, capture_output=True, text=True)
+        done[name] = {"exit": p.returncode, "s": round(time.time() - t0, 1), "tests": a.tests}
+        print(f"{name}: {'killed' if p.returncode == 1 else 'survived' if p.returncode == 0 else p.returncode}",
+              flush=True)
+
+    # The tests must pass on the unmutated source of the run first (a failure there is no kill).
+    base = subprocess.run([str(NETNS), str(PY), "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *a.tests],
+                          cwd=tree, env={**env_for(work, cache), "PYTHONPATH": f"{work / '_harness'}:{tree}"},
+                          capture_output=True, text=True)
+    if base.returncode != 0:
+        sys.exit(f"{' '.join(a.tests)} fail on the unmutated source of {work}:\n{base.stdout[-3000:]}")
+    with ThreadPoolExecutor(max_workers=a.jobs) as ex:
+        list(ex.map(one, names))
+    out_path.write_text(json.dumps(done, indent=1, sort_keys=True) + "\n")
+
+
 # -- the score ---------------------------------------------------------------------------------------
 
 STATUS = {1: "killed", 2: "killed", 3: "killed", 0: "survived", 33: "no tests", 5: "no tests",
@@ -353,14 +410,22 @@ def results(work: Path, sample: int) -> dict[str, dict[str, dict]]:
                 v[col] = now if Path(by.split("::")[0]).name in files else "survived"
         return v
 
+    rechecked = json.loads((work / "_recheck.json").read_text()) if (work / "_recheck.json").exists() else {}
+
+    def recheck(v: dict, name: str) -> dict:
+        if v["now"] in ("survived", "no tests") and rechecked.get(name, {}).get("exit") == 1:
+            v = {**v, "now": "killed", "by": "recheck: " + " ".join(rechecked[name]["tests"])}
+        return v
+
     for mod in modules(work):
         meta = work / "mutants" / f"{mod}.meta"
         if meta.exists():
             codes = json.loads(meta.read_text()).get("exit_code_by_key", {})
-            out[mod] = {k: verdict(k, STATUS.get(v, "suspicious")) for k, v in codes.items() if sampled(k, sample)}
+            out[mod] = {k: recheck(verdict(k, STATUS.get(v, "suspicious")), k) for k, v in codes.items()
+                        if sampled(k, sample)}
     phys = work / "_physics.json"
     if phys.exists():
-        out[PHYSICS] = {k: verdict(k, STATUS.get(v["exit"], "killed"))
+        out[PHYSICS] = {k: recheck(verdict(k, STATUS.get(v["exit"], "killed")), k)
                         for k, v in json.loads(phys.read_text()).items() if sampled(k, sample)}
     return out
 
@@ -401,7 +466,7 @@ def main() -> None:
     p.add_argument("--rev", default="HEAD")
     p.add_argument("--tests-rev", help="take tests/ from this commit instead")
     p.add_argument("--before-rev", default=BEFORE_REV, help="the commit the 'before' score is of")
-    for name in ("mutmut", "physics", "score"):
+    for name in ("mutmut", "physics", "recheck", "score"):
         p = sub.add_parser(name)
         p.add_argument("work")
         p.add_argument("--sample", type=int, default=1, help="keep 1 mutant in K (by name hash)")
@@ -409,7 +474,12 @@ def main() -> None:
         if name == "mutmut":
             p.add_argument("--max-children", type=int, default=2)
             p.add_argument("--match", nargs="*", help="only the mutants whose name matches one of these globs")
-            p.add_argument("--unfinished", action="store_true", help="only the mutants not killed yet")
+            p.add_argument("--unfinished", action="store_true",
+                           help="only the mutants not killed yet (timed-out ones again too)")
+        if name == "recheck":
+            p.add_argument("--tests", nargs="+", default=[f"tests/{t}" for t in HOLES])
+            p.add_argument("--jobs", type=int, default=2)
+            p.add_argument("--only", nargs="*", help="these mutants only (default: every survivor)")
         if name == "physics":
             p.add_argument("--jobs", type=int, default=2)
             p.add_argument("--rerun", action="store_true", help="run mutants that have a result again")
@@ -418,7 +488,8 @@ def main() -> None:
             p.add_argument("--survivors", action="store_true")
             p.add_argument("--json")
     a = ap.parse_args()
-    {"prepare": cmd_prepare, "mutmut": cmd_mutmut, "physics": cmd_physics, "score": cmd_score}[a.cmd](a)
+    {"prepare": cmd_prepare, "mutmut": cmd_mutmut, "physics": cmd_physics, "recheck": cmd_recheck,
+     "score": cmd_score}[a.cmd](a)
 
 
 if __name__ == "__main__":
