@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import can
-import msgpack
 import pytest
 
 from hil.bus.codec import Codec
@@ -110,10 +109,10 @@ def _stray_sender() -> socket.socket:
 def test_stray_datagrams_are_counted_and_skipped(mode: str) -> None:
     port = 45002 if mode == "single" else 45012
     strays = [
-        b"\xffnot msgpack at all",
-        msgpack.packb([1, 2, 3]),
-        msgpack.packb({"arbitration_id": 1, "dlc": 99, "data": b"x"}),  # Message(check=True) rejects
-        msgpack.packb({"no_such_field": 1}),
+        b"\xffnot a frame at all",  # neither 16 (can_frame) nor 72 (canfd_frame) bytes
+        struct.pack("<IBBBB8s", 0x20, 9, 0, 0, 0, bytes(8)),  # a classic frame claiming 9 bytes
+        struct.pack("<IBBBB64s", 0x20, 13, 0x05, 0, 0, bytes(64)),  # an FD length that no DLC gives
+        bytes(73),  # one byte too many for an FD frame
     ]
     dest = GROUP if mode == "single" else "239.74.0.32"  # groups: the group of id 0x20
     with _bus(port, mode, (0x20,)) as rx, _bus(port, mode, (0x21,)) as tx, _stray_sender() as raw:

@@ -315,6 +315,12 @@ class Shell:
             tmp = d / f"{self.role}.tmp.npz"
             np.savez(tmp, **tr)
             tmp.replace(d / f"{self.role}.npz")
+        # Each cycle's execution time and lateness, measured: beside the traces, not in them (they are
+        # not reproducible bit for bit); the Rerun recording shows them per cycle.
+        t = self.node.timing
+        tmp = d / f"{self.role}.timing.tmp.npz"
+        np.savez(tmp, exec_us=t.exec_us, lateness_us=t.lateness_us)
+        tmp.replace(d / f"{self.role}.timing.npz")
         stats = self.node.stats()
         stats.update(pid=os.getpid(), role=self.role, state=self.node.state, bad_frames=self.bad_frames,
                      unsendable_frames=self.unsendable, sched=self.sched)

@@ -117,10 +117,17 @@ def finish_stack(cfg: Any, out: Path, plan: Plan, summary: dict) -> dict:
                 arrays.update(trace.load(f))
     arrays = _stacked(arrays, arm.n)
     N = max((a.shape[0] for a in arrays.values()), default=0)
+    node_timing = {}
+    for node in lay.NODES:
+        f = out / "nodes" / f"{node}.timing.npz"
+        if f.exists():
+            with np.load(f) as z:
+                node_timing.update({lay.timing(node, what): z[what] for what in lay.NODE_TIMING if what in z.files})
+    arrays.update(node_timing)
     T = cfg.run.period_s
     rec = open_stream(plan, final)
     try:
-        keys: set[str] = set(signals.INTERNAL_KEYS)
+        keys: set[str] = set(signals.INTERNAL_KEYS) | set(node_timing)
         k_from = N + 1
         tree = None
         if mon is None or mon.get("error") or int(mon.get("cycles_sent") or 0) < N:

@@ -15,6 +15,7 @@ Timelines: `sim_time` (a duration, k * period) and `cycle` (a sequence, k). Join
 and per node, per bus, the arm and the events:
 
     timing/NODE/response_us (not the supervisor), timing/P/cpu_per_cycle_us (P: a node, bus_tap, monitor),
+    timing/NODE/exec_us, timing/NODE/lateness_us     each node's own record, per cycle (hil run)
     timing/joint_N/deadline_miss
     timing/supervisor/sync_interval_us, timing/supervisor/release_lateness_us (realtime)
     timing/dynamics/torque_latency_us
@@ -42,6 +43,9 @@ NODES = ("supervisor", "dynamics", *(f"joint_{j}" for j in range(1, 7)), "plant"
 # in realtime, release_lateness_us)
 RESPONSE_OF = NODES[1:]
 CPU_OF = ("bus_tap", "monitor", *NODES)  # timing/P/cpu_per_cycle_us, from the OS
+# timing/NODE/{exec_us,lateness_us}: what each node measured of itself per cycle (its compute, and how
+# late it ran after the frame or timer that released it), from DIR/nodes/NODE.timing.npz.
+NODE_TIMING = ("exec_us", "lateness_us")
 
 # Per joint: (group, series) -> what it is. The group is one plot per joint.
 JOINT_SERIES: dict[str, tuple[str, ...]] = {
