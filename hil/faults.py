@@ -48,10 +48,11 @@ def timeline_faults(cfg: RunConfig, codec: Codec, n_cycles: int) -> tuple[tuple[
         first, last = f.window(cfg.run.period_s, n_cycles)
         if isinstance(f, BabbleFault):
             can_id = codec.frame_id(f.frame) if f.frame else (f.can_id if f.can_id is not None else DEFAULT_BABBLE_ID)
-            babble.append(Babble(first, last, can_id, f.n_bytes, f.every_us, f.probability, cfg.run.seed, 100 + i))
+            babble.append(Babble(first, last, can_id, f.n_bytes, f.every_us, probability=f.probability,
+                                 seed=cfg.run.seed, stream=100 + i))
         elif isinstance(f, BitrateFault):
-            slow.append(SlowBus(first, last, float(f.bitrate), float(f.data_bitrate or f.bitrate), f.probability,
-                                cfg.run.seed, 100 + i))
+            slow.append(SlowBus(first, last, float(f.bitrate), float(f.data_bitrate or f.bitrate),
+                                probability=f.probability, seed=cfg.run.seed, stream=100 + i))
     return tuple(babble), tuple(slow)
 
 

@@ -62,31 +62,36 @@ def arbitrate(requests: Sequence[Request]) -> list[float]:
 
 
 @dataclass(frozen=True)
-class Babble:
-    """A node flooding one id: a frame queued every `every_us` over cycles [first, last], each with
-    `probability`, drawn from (seed, cycle, slot) so that every run with the seed babbles alike."""
+class _Seeded:
+    """A fault on the timing model: on over cycles [first, last], and in each cycle (or for each of its
+    frames, `slot`) with `probability`, drawn from (seed, cycle, slot) so every run with the seed agrees."""
 
     first: int
     last: int
-    can_id: int
-    n_bytes: int
-    every_us: float
-    probability: float = 1.0
-    seed: int = 0
-    stream: int = 0
+    probability: float = field(default=1.0, kw_only=True)
+    seed: int = field(default=0, kw_only=True)
+    stream: int = field(default=0, kw_only=True)
+
+    def acts(self, k: int, slot: int = 0) -> bool:
+        return self.first <= k <= self.last and (
+            self.probability >= 1.0 or uniform(self.seed, k, slot, self.stream) <= self.probability)
 
 
 @dataclass(frozen=True)
-class SlowBus:
-    """The control bus at other bit rates over cycles [first, last], in each with `probability`."""
+class Babble(_Seeded):
+    """A node flooding one id: a frame queued every `every_us`."""
 
-    first: int
-    last: int
+    can_id: int
+    n_bytes: int
+    every_us: float
+
+
+@dataclass(frozen=True)
+class SlowBus(_Seeded):
+    """The control bus at other bit rates."""
+
     bitrate: float
     data_bitrate: float
-    probability: float = 1.0
-    seed: int = 0
-    stream: int = 0
 
 
 @dataclass(frozen=True)
@@ -112,7 +117,7 @@ class Timeline:
 
     def _rates(self, k: int) -> tuple[float, float]:
         for s in self.slow:
-            if s.first <= k <= s.last and (s.probability >= 1.0 or uniform(s.seed, k, 0, s.stream) <= s.probability):
+            if s.acts(k):
                 return s.bitrate, s.data_bitrate
         return float(self.bus.bitrate), float(self.bus.data_bitrate if self.bus.fd else self.bus.bitrate)
 
@@ -135,8 +140,7 @@ class Timeline:
             if b.first <= k <= b.last:
                 tx = self._tx_us(b.n_bytes, True, True, rates)
                 n = int(self.period_us // b.every_us)
-                reqs += [Request(i * b.every_us, b.can_id, tx, "BABBLE") for i in range(n)
-                         if b.probability >= 1.0 or uniform(b.seed, k, i, b.stream) <= b.probability]
+                reqs += [Request(i * b.every_us, b.can_id, tx, "BABBLE") for i in range(n) if b.acts(k, i)]
         sync_end = arbitrate(reqs)[0]
         for node, node_id in self.hb_ids.items():
             if (k + node_id) % self.hb_every == 0:
