@@ -208,10 +208,13 @@ def test_supervisor_lockstep_run_ends_after_the_last_cycle() -> None:
         out: list = []
         for j in range(1, 7):
             out += feed(sup, f"JOINT_STATE_J{j}", k * 0.01, cycle=k, enc_count=0, qd_est=0.0, u=0.0)
+            if j < 6:
+                assert out == [], (k, j)  # the barrier: all six joint states of the cycle
         if k + 1 < CYCLES:
             assert only(out, "SYNC").cycle == k + 1
     assert only(out, "RUN_CONTROL").command == STOP
     assert (sup.state, sup.cycle, sup.exit_code) == ("STOP", CYCLES, 0)
+    assert sup.report()["failure"] is None  # summary.json: null for a run that did not fail
     assert feed(sup, "JOINT_STATE_J1", 1.0, cycle=CYCLES, enc_count=0, qd_est=0.0, u=0.0) == []
 
 
@@ -413,3 +416,75 @@ def test_coprocessor_lockstep_jitter_below_a_microsecond_still_applies() -> None
     diff = t_done[0.5] - t_done[0.0]
     assert np.all(np.abs(diff) < 5 * 0.5) and np.std(diff) > 0.1  # the jitter, and only the jitter
     assert len(set(diff.tolist())) == 8
+
+
+def test_joint_controller_is_ready_once_it_has_read_an_encoder() -> None:
+    jc = node("joint_2", config())
+    assert jc.boot() == [] and jc.state == "BOOT"  # nothing from the plant yet
+    feed(jc, "ENCODER_J2", 0.0, cycle=0, count=5)  # the plant publishes cycle 0's counts before the run
+    hb = only(jc.boot(), "HEARTBEAT_JOINT_2")
+    assert jc.state == "READY" and hb.state == STATES["READY"]
+
+
+def test_plant_node_steps_on_a_newer_cycle_and_drops_a_late_code() -> None:
+    """Six DAC codes make a cycle. A code of the next cycle before all six are in: the plant steps with
+    what it holds (the missing codes count as lost) and goes on; a code of a past cycle is late, ignored."""
+    pl = node("plant", config(scheme="IJC1"))
+    out = pl.boot()
+    assert pl.state == "READY" and names(out) == ["HEARTBEAT_PLANT", *(f"ENCODER_J{j}" for j in range(1, 7))]
+    assert {f.cycle for f in out[1:]} == {0}
+    for j in range(1, 6):
+        assert feed(pl, f"DAC_J{j}", 0.001, cycle=0, code=1000.0 * j) == []
+    out = feed(pl, "DAC_J1", 0.003, cycle=1, code=-50.0)  # joint 6's code of cycle 0 never came
+    assert [f.cycle for f in out if f.NAME.startswith("ENCODER_")] == [1] * 6
+    assert pl.timing.lost_frames == 1 and pl.cycle == 1
+    tau0 = pl.traces()["tau_cmd"][0]
+    assert np.all(tau0[:5] != 0.0) and tau0[5] == 0.0  # held over cycle 0: five codes and joint 6's old zero
+    assert feed(pl, "DAC_J4", 0.0031, cycle=0, code=7.0) == [] and pl.timing.late_frames == 1
+    for j in range(2, 6):
+        assert feed(pl, f"DAC_J{j}", 0.0032, cycle=1, code=0.0) == []
+    out = feed(pl, "DAC_J6", 0.0033, cycle=1, code=0.0)
+    assert [f.cycle for f in out if f.NAME.startswith("ENCODER_")] == [2] * 6
+    assert pl.traces()["tau_cmd"][1][0] == pytest.approx(-50.0 / 32767 * pl.plant._fs[0], rel=1e-12)
+
+
+def test_plant_encoder_noise_has_the_configured_size_in_counts() -> None:
+    from hil.config import PlantSection
+    from hil.plant.model import Plant
+
+    cfg = load_config()
+    cfg, arm, _ = load_run(cfg)
+    plant = Plant(arm, PlantSection(encoder_noise_counts=3.0, encoder_quantization=False), 0.002, seed=4)
+    plant.x[0] = 0.5  # rad
+    counts = np.array([plant.encoder(0, k) for k in range(4000)])
+    exact = 0.5 / (2 * math.pi) * 65536
+    assert abs(counts.mean() - exact) < 0.3 and counts.std() == pytest.approx(3.0, rel=0.06)
+
+
+def test_supervisor_heartbeat_states_and_their_events() -> None:
+    sup = node("supervisor", config())
+    feed(sup, "HEARTBEAT_JOINT_5", 0.25, state=STATES["READY"], counter=1)
+    feed(sup, "HEARTBEAT_JOINT_5", 0.3, state=STATES["READY"], counter=2)  # no change, no event
+    feed(sup, "HEARTBEAT_DYNAMICS", 0.35, state=9, counter=1)  # a code no state has (a foreign or broken frame)
+    assert sup.peer_state["joint_5"] == "READY" and sup.peer_state["dynamics"] == "UNKNOWN"
+    assert sup.events == [{"cycle": -1, "t": -sup.T, "wall": 0.25, "kind": "state",
+                           "text": "joint_5: UNKNOWN -> READY"}]
+    assert sup.peer_seen == {"joint_5": 0.3, "dynamics": 0.35} and sup.peer_seen_cycle["joint_5"] == 0
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_every_node_takes_only_frames_the_dbc_has(mode: str) -> None:
+    """The shell sets its acceptance filters from `handlers`: a name the DBC does not have is a typo."""
+    cfg = config(mode=mode)
+    roles = ["supervisor", *PEERS, "plant"]
+    for role in roles:
+        n = node(role, cfg)
+        known = set(n.codec.names())
+        assert set(n.handlers) <= known, (role, sorted(set(n.handlers) - known))
+        assert n.mailbox <= set(n.handlers), role
+    sup = node("supervisor", config(mode=mode, scheme="CT1"))
+    want = {f"HEARTBEAT_{p.upper()}" for p in PEERS} | {f"STATS_{p.upper()}" for p in PEERS} | {
+        f"EMCY_{p.upper()}" for p in PEERS}
+    if mode == "lockstep":  # the cycle's traffic is its barrier
+        want |= {f"JOINT_STATE_J{j}" for j in range(1, 7)} | {"TORQUE_CMD"}
+    assert want <= set(sup.handlers)

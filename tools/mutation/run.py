@@ -290,7 +290,7 @@ def cmd_physics(a: argparse.Namespace) -> None:
 
 
 def run_tests(w: Path, tests: list[str], cache: Path, timeout: float) -> int:
-    env = env_for(w, cache)
+    env = env_for(w.parents[1], cache)  # w = WORK/_phys/wN
     env["PYTHONPATH"] = f"{w.parents[1] / '_harness'}:{w}"
     env["NUMBA_CACHE_DIR"] = str(w / "_numba")
     args = [str(NETNS), str(PY), "-m", "pytest", "-x", "-q", "-p", "mutmut_harness", "-p", "no:cacheprovider",
