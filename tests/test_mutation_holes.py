@@ -488,3 +488,32 @@ def test_every_node_takes_only_frames_the_dbc_has(mode: str) -> None:
     if mode == "lockstep":  # the cycle's traffic is its barrier
         want |= {f"JOINT_STATE_J{j}" for j in range(1, 7)} | {"TORQUE_CMD"}
     assert want <= set(sup.handlers)
+
+
+@pytest.mark.parametrize("joint", [1, 2, 3])
+def test_structural_mode_of_one_joint_with_the_others_rigid(joint: int) -> None:
+    """A mode on one joint only (0-based `joint`), none on the others: its output y follows the closed-form
+    step response of the unit-DC-gain second-order filter to the held torque. (A mode switched off on one
+    joint must not touch another's: the kernel writes every joint's derivatives in one loop.)"""
+    from hil.config import PlantSection
+    from hil.plant.model import Plant
+
+    _, arm, _ = load_run(load_config())
+    hz, zeta = 25.0, 0.1
+    mode = [0.0] * 6
+    mode[joint] = hz
+    zero = [0.0] * 6
+    plant = Plant(arm, PlantSection(mode_hz=mode, mode_damping=[zeta] * 6, viscous_nms=zero, coulomb_nm=zero,
+                                    amp_time_constant_s=0.0, locked_joints=[1, 2, 3, 4, 5, 6]), 0.002)
+    plant.set_dac(joint, 3000.0)
+    tau = plant.tau_cmd[joint]
+    assert tau != 0.0
+    w = 2 * math.pi * hz
+    wd = w * math.sqrt(1 - zeta**2)
+    n = 6
+    for k in range(1, 16):
+        plant.step()
+        t = 0.002 * k
+        y = tau * (1 - math.exp(-zeta * w * t) * (math.cos(wd * t) + zeta / math.sqrt(1 - zeta**2) * math.sin(wd * t)))
+        assert plant.x[3 * n + joint] == pytest.approx(y, rel=1e-6, abs=1e-9 * abs(tau)), k
+        assert plant.applied_torque[joint] == plant.x[3 * n + joint]
