@@ -261,7 +261,7 @@ def cmd_physics(a: argparse.Namespace) -> None:
         w = workers[0]
         (w / PHYSICS).write_text(orig)
         t0 = time.time()
-        rc = run_tests(w, tests, cache, timeout=1800)
+        rc = run_tests(w, tests, cache, timeout=1800, mutant="")
         if rc != 0:
             sys.exit(f"the tests fail on the unmutated source (exit {rc}) in {w}")
         return time.time() - t0
@@ -275,7 +275,7 @@ def cmd_physics(a: argparse.Namespace) -> None:
         try:
             (w / PHYSICS).write_text(source)
             t0 = time.time()
-            rc = run_tests(w, tests, cache, timeout=max(60.0, 5 * base))
+            rc = run_tests(w, tests, cache, timeout=max(60.0, 5 * base), mutant=name)
             dt = time.time() - t0
         finally:
             (w / PHYSICS).write_text(orig)
@@ -289,8 +289,9 @@ def cmd_physics(a: argparse.Namespace) -> None:
         list(ex.map(one, todo))
 
 
-def run_tests(w: Path, tests: list[str], cache: Path, timeout: float) -> int:
+def run_tests(w: Path, tests: list[str], cache: Path, timeout: float, mutant: str) -> int:
     env = env_for(w.parents[1], cache)  # w = WORK/_phys/wN
+    env["MUTANT_UNDER_TEST"] = mutant  # only for the harness's kill log: this tree has no trampolines
     env["PYTHONPATH"] = f"{w.parents[1] / '_harness'}:{w}"
     env["NUMBA_CACHE_DIR"] = str(w / "_numba")
     args = [str(NETNS), str(PY), "-m", "pytest", "-x", "-q", "-p", "mutmut_harness", "-p", "no:cacheprovider",
