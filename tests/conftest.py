@@ -138,6 +138,15 @@ class StackRunner:
         return done.returncode, summary
 
 
+def run_diagnostics(out: Path) -> str:
+    """What to print when a run did not do what was expected: its output and the node logs."""
+    parts = []
+    for f in [out.parent / f"{out.name}.stdout.txt", *sorted((out / "logs").glob("*.log"))]:
+        if f.exists() and f.stat().st_size:
+            parts.append(f"--- {f.name}\n{f.read_text(errors='replace')[-3000:]}")
+    return "\n".join(parts)
+
+
 def kill_group(proc: subprocess.Popen) -> None:
     try:
         os.killpg(proc.pid, signal.SIGKILL)

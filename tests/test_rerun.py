@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import ROOT, _hil_command, kill_group, skip_or_fail
+from conftest import run_diagnostics as _diag
 
 from hil.config import load_config
 from hil.sim import trace
@@ -32,12 +33,6 @@ T1_CYCLES = 1751
 ENV = {**os.environ, "CI": "true"}  # Rerun's analytics off in every child
 
 
-def _diag(out: Path) -> str:
-    parts = []
-    for f in [out.parent / f"{out.name}.stdout.txt", *sorted((out / "logs").glob("*.log"))]:
-        if f.exists() and f.stat().st_size:
-            parts.append(f"--- {f.name}\n{f.read_text(errors='replace')[-3000:]}")
-    return "\n".join(parts)
 
 
 def read_rrd(path: Path) -> tuple[dict[str, dict[str, np.ndarray]], list, list]:

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import run_diagnostics as _diag
 
 from hil.bus.codec import Codec
 from hil.bus.log import read_log
@@ -36,13 +37,6 @@ CODEC = Codec()
 
 # -- helpers ---------------------------------------------------------------------------------------------
 
-def _diag(out: Path) -> str:
-    """What to print when a run did not do what was expected: its output and the node logs."""
-    parts = []
-    for f in [out.parent / f"{out.name}.stdout.txt", *sorted((out / "logs").glob("*.log"))]:
-        if f.exists() and f.stat().st_size:
-            parts.append(f"--- {f.name}\n{f.read_text(errors='replace')[-3000:]}")
-    return "\n".join(parts)
 
 
 def decoded(out: Path) -> dict[str, list[tuple[float, str, dict]]]:

@@ -11,16 +11,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from conftest import run_diagnostics as _diag
 
 pytestmark = pytest.mark.stack
 
 
-def _diag(out: Path) -> str:
-    parts = []
-    for f in [out.parent / f"{out.name}.stdout.txt", *sorted((out / "logs").glob("*.log"))]:
-        if f.exists() and f.stat().st_size:
-            parts.append(f"--- {f.name}\n{f.read_text(errors='replace')[-3000:]}")
-    return "\n".join(parts)
 
 
 def test_realtime_torques_are_on_time_at_a_generous_period(stack_runner, tmp_path: Path) -> None:
