@@ -17,7 +17,7 @@ from hil.bus.load import frame_bits
 from hil.bus.timeline import Request, arbitrate
 from hil.cli import main
 from hil.config import load_config, parse_config
-from hil.faults import timeline_faults
+from hil.faults.timing import timeline_faults
 from hil.sim.reference import simulate
 
 T8, T2 = 135.0, 75.0

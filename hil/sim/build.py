@@ -63,7 +63,7 @@ def load_run(cfg: RunConfig) -> tuple[RunConfig, ArmModel, Trajectory]:
 
 def make_timeline(cfg: RunConfig, n: int, codec: Codec, n_cycles: int) -> Timeline:
     """The control bus's CAN timing model for this run (lockstep's virtual timeline), faults included."""
-    from hil.faults import timeline_faults
+    from hil.faults.timing import timeline_faults
 
     on_ctrl = ["supervisor", "dynamics", *(f"joint_{j}" for j in range(1, n + 1))]
     babble, slow = timeline_faults(cfg, codec, n_cycles)
