@@ -386,13 +386,16 @@ def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
     base_path = (path.parent / base).resolve()
     if base_path in seen or base_path == path.resolve():
         raise ConfigError("base", f"{base!r} includes itself")
-    merged = _read_toml(base_path, (*seen, path.resolve()))
-    for key, val in raw.items():
-        if isinstance(val, dict) and isinstance(merged.get(key), dict):
-            merged[key] = {**merged[key], **val}
-        else:
-            merged[key] = val
-    return merged
+    return _lay_over(_read_toml(base_path, (*seen, path.resolve())), raw)
+
+
+def _lay_over(base: dict, top: dict) -> dict:
+    """`top`'s keys over `base`'s, table by table at every depth: a host's `[bus.ctrl]` that sets only its
+    address keeps the port its base set (README: spreading the stack over hosts). Lists are replaced."""
+    out = dict(base)
+    for key, val in top.items():
+        out[key] = _lay_over(out[key], val) if isinstance(val, dict) and isinstance(out.get(key), dict) else val
+    return out
 
 
 def check_per_joint(cfg: RunConfig, n: int, J: list[float] | None = None) -> None:

@@ -47,3 +47,21 @@ def test_a_variant_config_states_only_what_it_changes(tmp_path: Path) -> None:
     with pytest.raises(ConfigError) as exc:
         load_config(tmp_path / "loop.toml")
     assert exc.value.key == "base"
+
+
+def test_a_host_config_over_a_shared_one_keeps_the_shared_bus_keys(tmp_path: Path) -> None:
+    """The README's recipe for a stack over hosts: a shared config, and per host a file with `base` that
+    sets only its bus address; the base's other `[bus.ctrl]` keys (here the port) stay."""
+    (tmp_path / "stack.toml").write_text('[run]\ntrajectory = "step"\n[bus.ctrl]\nport = 43300\nfd = true\n'
+                                         '[bus.wiring]\nport = 43301\n')
+    (tmp_path / "host_a.toml").write_text('base = "stack.toml"\n[bus.ctrl]\ninterface_address = "10.77.0.1"\n'
+                                          'hop_limit = 1\n[bus.wiring]\ninterface_address = "10.77.0.1"\n'
+                                          'hop_limit = 1\n')
+    shared, host = load_config(tmp_path / "stack.toml"), load_config(tmp_path / "host_a.toml")
+    assert (host.bus.ctrl.port, host.bus.wiring.port, host.run.trajectory) == (43300, 43301, "step")
+    assert (host.bus.ctrl.interface_address, host.bus.ctrl.hop_limit) == ("10.77.0.1", 1)
+    a, b = shared.model_dump(), host.model_dump()
+    for name in ("ctrl", "wiring"):
+        for key in ("interface_address", "hop_limit"):
+            del a["bus"][name][key], b["bus"][name][key]
+    assert a == b
