@@ -83,13 +83,17 @@ class StackRunner:
         index = int(worker[2:]) if worker[2:].isdigit() else 0
         self._ports = itertools.count(46000 + 500 * (index % 30), 2)
 
+    def port_pair(self) -> int:
+        """A fresh port for bus.ctrl (bus.wiring takes the next one), not used by any other run here."""
+        return next(self._ports)
+
     def config(self, cfg_overrides: dict, out: Path) -> Path:
         """Write the default config with the overrides (and a fresh port pair) as JSON beside `out`."""
         from hil.config import load_config, parse_config
 
         base = load_config()
         raw = base.model_dump(mode="json")
-        port = next(self._ports)
+        port = self.port_pair()
         _merge(raw, {"bus.ctrl.port": port, "bus.wiring.port": port + 1})
         _merge(raw, cfg_overrides)
         raw["base_dir"] = base.base_dir
