@@ -51,8 +51,10 @@ trajectory = "step"
 [trajectory]
 step_duration_s = 0.2
 [bus.ctrl]
+interface = "udp_multicast"
 port = {port}
 [bus.wiring]
+interface = "udp_multicast"
 port = {port1}
 """
 
