@@ -46,9 +46,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     _split_rerun(args)
     from hil.report import print_summary
     from hil.sim import trace
+    from hil.sim.build import load_run
     from hil.sim.reference import simulate
 
     cfg = _config(args)
+    load_run(cfg)  # what needs the arm and the DBC (per-joint lists, fault frames) fails before the folder is made
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tr = simulate(cfg)

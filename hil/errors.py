@@ -23,6 +23,14 @@ def config_error_from_validation(exc: ValidationError, prefix: str = "") -> Conf
     msg = err["msg"]
     if err["type"] == "extra_forbidden":
         msg = "unknown key"
+    elif err["type"] in ("union_tag_invalid", "union_tag_not_found"):
+        # A discriminated union (`[[faults]]` on `kind`): name the tag's own key, not only its table.
+        ctx = err.get("ctx", {})
+        tag_key = str(ctx.get("discriminator", "kind")).strip("'")
+        loc = f"{loc}.{tag_key}" if loc else tag_key
+        msg = (f"unknown {tag_key} {ctx.get('tag')!r}; expected one of {ctx.get('expected_tags')}"
+               if err["type"] == "union_tag_invalid" else "required")
+        return ConfigError(prefix + loc, msg)
     elif msg.startswith("Value error, "):
         msg = msg[len("Value error, ") :]
         # Validators raise "key: reason"; put the key into the path.
