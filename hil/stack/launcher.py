@@ -45,17 +45,20 @@ PROC_TITLE = "hil-node"
 __all__ = ["BUS_LOAD_FILE", "EXIT_INTERRUPTED", "EXIT_NODE_DIED", "EXIT_OK", "EXIT_START_FAILED", "run_stack"]
 
 
-def _die_with_parent() -> None:
+def _die_with_parent(launcher: int) -> None:
     """SIGTERM this process when the launcher dies, however it dies (even SIGKILL)."""
     try:
         ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
     except (OSError, AttributeError):
         pass
+    # A launcher that died between the fork and the prctl sent nothing: this child is already an orphan.
+    if os.getppid() != launcher:
+        os._exit(128 + signal.SIGTERM)
 
 
-def _child(proc: Process, cfg: RunConfig, out: Path, started: object, ready: object) -> None:
+def _child(proc: Process, cfg: RunConfig, out: Path, started: object, ready: object, launcher: int) -> None:
     """A forked row of the process table: its log, its scheduling, then the node or the tap."""
-    _die_with_parent()
+    _die_with_parent(launcher)
     # What `ps` and `top` show for this process: its role and run, not the launcher's command line.
     setproctitle.setproctitle(f"{PROC_TITLE} {proc.name} --out {out}")
     os.environ["HIL_LAUNCHED"] = "1"
@@ -120,8 +123,8 @@ class Stack:
             if p.name in self.skip:
                 continue
             ready = self.ctx.Event()
-            child = self.ctx.Process(target=_child, name=p.name, args=(p, self.cfg, self.out, self.started, ready),
-                                     daemon=False)
+            child = self.ctx.Process(target=_child, name=p.name, daemon=False,
+                                     args=(p, self.cfg, self.out, self.started, ready, os.getpid()))
             child.start()
             self.procs[p.name] = child
             if p.kind != "node":  # the tap and the monitor listen before any node sends
