@@ -4,7 +4,7 @@ A shared config holds the run; each host's config names it as `base` and sets on
 and `hop_limit = 1`; the roles start with `hil node ROLE --config HOST.toml --out DIR`, the supervisor last.
 The two hosts are two network namespaces joined by a veth pair, 4 roles in one and 5 in the other, so
 both buses cross the link. Every node's traces must equal a one-host `hil run` of the shared config bit for
-bit (lockstep), and so must their merge.
+bit (lockstep), and so must their merge, under seeded encoder noise and a babbling node.
 
 Nothing may leave the machine. The test runs only inside the private network namespace that
 `private_netns` moved pytest into (as root). From there it starts two holder processes in namespaces
@@ -44,12 +44,22 @@ HOSTS = {  # host: (veth end, its address, the roles it runs, in start order)
 }
 NODE_TIMEOUT_S = 150.0
 
+# The run: seeded encoder noise and a babbling node (CAN timing model) too, which every host must draw alike.
 SHARED = """\
 # stack.toml: the run, the same on every host.
 [run]
 trajectory = "step"
+seed = 11
 [trajectory]
 step_duration_s = 0.2
+[plant]
+encoder_noise_counts = 2.0
+[[faults]]
+kind = "babble"
+node = "joint_3"
+at_cycle = 30
+cycles = 10
+every_us = 100.0
 [bus.ctrl]
 interface = "udp_multicast"
 port = {port}
@@ -249,7 +259,10 @@ def test_the_stack_over_two_hosts_equals_one_host_bit_for_bit(two_hosts: dict[st
     for name, h in two_hosts.items():
         for role in h.roles:
             rec = json.loads((work / f"out_{name}" / "nodes" / f"{role}.json").read_text())
-            assert (rec["cycles"], rec["state"], rec["bad_frames"], rec["misses"]) == (n, "STOP", 0, 0), (role, rec)
+            one_rec = json.loads((one / "nodes" / f"{role}.json").read_text())
+            assert (rec["cycles"], rec["state"], rec["bad_frames"]) == (n, "STOP", 0), (role, rec)
+            for key in ("misses", "miss_policy"):
+                assert rec[key] == one_rec[key], (role, key)
             for bus in rec["bus"].values():
                 if "channel" in bus:
                     assert bus["interface"] == "udp_loopback" and f"via {h.address} " in bus["channel"], bus
@@ -269,3 +282,7 @@ def test_the_stack_over_two_hosts_equals_one_host_bit_for_bit(two_hosts: dict[st
     assert {"q_true", "enc", "code", "u", "tau_ct"} <= set(ref) & set(merged)
     for key in sorted(set(ref) & set(merged)):
         assert _bitwise_equal(merged[key], ref[key]), f"{key}: {_first_difference(merged[key], ref[key])}"
+    # The run had its noise and its fault: joint 2 is held (its counts are the noise alone), and the
+    # babbler's cycles missed the coprocessor's deadline.
+    assert len(set(merged["enc_true"][:20, 1].tolist())) > 2
+    assert np.flatnonzero(merged["miss"].any(axis=1)).tolist() == list(range(30, 40))
