@@ -179,6 +179,8 @@ def two_hosts(private_netns: bool) -> Iterator[dict[str, Host]]:
         for h in hosts.values():
             kill_group(h.holder)
             h.holder.wait(10)
+        for veth in {v for v, _, _ in HOSTS.values()} & _outer_interfaces():  # made, not moved (a failed setup)
+            subprocess.run(["ip", "link", "del", veth], capture_output=True, check=False)
         assert _outer_interfaces() == {"lo"}  # the veth pair went with the namespaces
 
 
