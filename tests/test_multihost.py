@@ -252,7 +252,9 @@ def test_the_stack_over_two_hosts_equals_one_host_bit_for_bit(two_hosts: dict[st
     before = {name: _net_dev(h.holder.pid)[h.veth] for name, h in two_hosts.items()}
     _wait_all(_start_nodes(two_hosts, cfg_dir, work), work)
 
-    # Both buses crossed the veth, both ways, and each node's buses were on its host's address.
+    # Frames crossed the veth both ways (and on both buses, or the run could not have ended: joint_1 on a
+    # reads the plant's encoders on b, joint_3 on b the supervisor's SYNC on a); each node's buses were on
+    # its host's address (its record says so).
     for name, h in two_hosts.items():
         rx, tx = (after - b for after, b in zip(_net_dev(h.holder.pid)[h.veth], before[name], strict=True))
         assert rx > 0 and tx > 0, (name, rx, tx)
