@@ -138,12 +138,32 @@ class SafetySection(_Strict):
     # The supervisor stops the run (e-stop, FAULT) when a joint's following error |q_d - q| passes this.
     following_error_rad: PerJoint = Field(default_factory=lambda: [1.0] * 6)
 
+    # The supervisor e-stops when a joint's reported position comes within this margin of its position
+    # limit (the arm's joint_lower_rad / joint_upper_rad, configs/dd_arm2.toml); 0: at the limit itself.
+    limit_margin_rad: PerJoint = Field(default_factory=lambda: [0.1] * 6)
+    # The joint controllers' encoder plausibility checks (docs/faults.md, "Sensor and actuator faults").
+    # A jump: the change of the per-cycle count step beyond this many counts, more than the joint can
+    # accelerate in one cycle. None: 2 (torque_limit / J) T^2 counts plus 32 for quantization and noise.
+    encoder_jump_counts: PerJoint | None = None
+    # Stuck: the count unchanged for this many cycles in a row while the torque written is at least
+    # this fraction of the joint's torque limit.
+    encoder_stuck_cycles: int = Field(10, ge=2, le=100_000)
+    encoder_stuck_torque: float = Field(0.5, gt=0.0, le=1.0)
+
     @field_validator("following_error_rad")
     @classmethod
     def _positive(cls, v: PerJoint) -> PerJoint:
         for x in v:
             if not (math.isfinite(x) and x > 0):
                 raise ValueError(f"{x} must be finite and > 0")
+        return v
+
+    @field_validator("limit_margin_rad", "encoder_jump_counts")
+    @classmethod
+    def _nonneg_finite(cls, v: PerJoint | None) -> PerJoint | None:
+        for x in v or ():
+            if not (math.isfinite(x) and 0 <= x <= 10_000):
+                raise ValueError(f"{x} outside [0, 10000]")
         return v
 
 
@@ -261,7 +281,72 @@ class BitrateFault(_Fault):
     data_bitrate: int | None = Field(None, gt=0, le=8_000_000)
 
 
-Fault = Annotated[BabbleFault | BitrateFault, Field(discriminator="kind")]
+class _JointFault(_Fault):
+    """A sensor or actuator fault of one joint: it acts in the plant, where the real one would
+    (hil.faults.sensors). `probability`: that it acts in each cycle of its window."""
+
+    joint: int = Field(ge=1, le=6, description="1-based, the paper's numbering")
+
+
+class EncoderNoiseFault(_JointFault):
+    """Extra noise on one encoder's reading, drawn from (seed, cycle, joint)."""
+
+    kind: Literal["encoder_noise"]
+    sigma_counts: float = Field(gt=0.0, le=10_000.0)
+
+
+class EncoderGlitchFault(_JointFault):
+    """The reading jumps by `counts` (a bit error, a lost read-out) in each cycle the fault acts."""
+
+    kind: Literal["encoder_glitch"]
+    counts: int = Field(ge=-32768, le=32767)
+
+    @field_validator("counts")
+    @classmethod
+    def _nonzero(cls, v: int) -> int:
+        if v == 0:
+            raise ValueError("a jump of 0 counts is no fault")
+        return v
+
+
+class EncoderStuckFault(_JointFault):
+    """The reading freezes: in each cycle the fault acts, the encoder repeats its previous count."""
+
+    kind: Literal["encoder_stuck"]
+
+
+class DacStuckFault(_JointFault):
+    """The DAC output stuck at `code` (default: the code it had when the fault began)."""
+
+    kind: Literal["dac_stuck"]
+    code: int | None = Field(None, ge=-(1 << 23), le=(1 << 23) - 1)
+
+
+class AmpSaturationFault(_JointFault):
+    """The current amplifier saturates at `limit_nm`, below the arm's torque_limit_nm."""
+
+    kind: Literal["amp_saturation"]
+    limit_nm: float = Field(gt=0.0, le=10_000.0)
+
+
+class PayloadChangeFault(_JointFault):
+    """A payload picked up during the run (and put down at the window's end): the controller's model
+    no longer matches the arm. A point mass on link `joint` (default the last), at `com_m` in its frame."""
+
+    kind: Literal["payload_change"]
+    joint: int = Field(6, ge=1, le=6, description="the link that carries it")
+    payload_kg: float = Field(gt=0.0, le=50.0)
+    com_m: tuple[float, float, float] = Field((0.0, 0.0, 0.0), strict=False)  # a TOML array is a list
+
+    @model_validator(mode="after")
+    def _once(self) -> PayloadChangeFault:
+        if self.probability != 1.0:
+            raise ValueError("probability: a payload is picked up once; it does not apply")
+        return self
+
+
+Fault = Annotated[BabbleFault | BitrateFault | EncoderNoiseFault | EncoderGlitchFault | EncoderStuckFault
+                  | DacStuckFault | AmpSaturationFault | PayloadChangeFault, Field(discriminator="kind")]
 
 
 class RunConfig(_Strict):
@@ -402,7 +487,7 @@ def check_per_joint(cfg: RunConfig, n: int, J: list[float] | None = None) -> Non
         ("plant", ("mass_error", "inertia_error", "viscous_nms", "coulomb_nm", "mode_hz", "mode_damping")),
         ("controller", ("kp", "kv")),
         ("trajectory", ("complex_amplitude_rad",)),
-        ("safety", ("following_error_rad",)),
+        ("safety", ("following_error_rad", "limit_margin_rad", "encoder_jump_counts")),
     ):
         sec = getattr(cfg, sec_name)
         for key in keys:

@@ -45,6 +45,10 @@ EMCY_CODE = {
     4: "SATURATION",
     5: "WATCHDOG",
     6: "INTERNAL",
+    # Sensor checks and the supervisor's joint limits (hil.faults.sensors).
+    16: "ENCODER_JUMP",
+    17: "ENCODER_STUCK",
+    18: "JOINT_LIMIT",
 }
 
 # kind -> (bits, signed, float, natural min, natural max)

@@ -7,6 +7,7 @@ Hot loops never touch this object's arrays for writing; they get a `Workspace`
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +38,9 @@ class DriveConfig(BaseModel):
     J: list[float] = Field(min_length=1)
     kp: list[float] = Field(min_length=1)
     kv: list[float] = Field(min_length=1)
+    # Joint position limits (rad); omitted: the URDF's. Inside one encoder revolution.
+    joint_lower_rad: list[float] | None = None
+    joint_upper_rad: list[float] | None = None
     gravity: tuple[float, float, float] = GRAVITY
 
     @model_validator(mode="after")
@@ -58,6 +62,19 @@ class DriveConfig(BaseModel):
             for v in getattr(self, key):
                 if v < 0:
                     raise ValueError(f"{key}: {v} must be >= 0")
+        lo, hi = self.joint_lower_rad, self.joint_upper_rad
+        if (lo is None) != (hi is None):
+            raise ValueError("joint_upper_rad: give joint_lower_rad and joint_upper_rad together")
+        if lo is not None and hi is not None:
+            for key, vals in (("joint_lower_rad", lo), ("joint_upper_rad", hi)):
+                if len(vals) != n:
+                    raise ValueError(f"{key}: has {len(vals)} values, J has {n}")
+                for v in vals:
+                    if not -math.pi <= v <= math.pi:
+                        raise ValueError(f"{key}: {v} outside [-pi, pi]: the encoders read one revolution")
+            for j, (a, b) in enumerate(zip(lo, hi, strict=True)):
+                if not a < 0.0 < b:
+                    raise ValueError(f"joint_upper_rad: joint {j + 1}: [{a}, {b}] must contain home (0)")
         return self
 
 
@@ -145,8 +162,8 @@ def _from_bodies(name: str, bodies: list[Body], drive: DriveConfig | None, urdf:
         com=_ro(st("com")),
         inertia=_ro(st("inertia")),
         gravity=_ro(np.array(drive.gravity)),
-        q_lower=_ro(st("lower")),
-        q_upper=_ro(st("upper")),
+        q_lower=_ro(np.array(drive.joint_lower_rad) if drive.joint_lower_rad is not None else st("lower")),
+        q_upper=_ro(np.array(drive.joint_upper_rad) if drive.joint_upper_rad is not None else st("upper")),
         encoder_counts=_ro(np.array(drive.encoder_counts_per_rev)),
         dac_bits=_ro(np.array(drive.dac_bits)),
         dac_full_scale=_ro(np.array(drive.dac_full_scale_nm)),

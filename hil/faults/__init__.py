@@ -4,6 +4,9 @@ One module per family of kinds, each saying where its faults act and what detect
 
 * `hil.faults.timing`: `babble` and `bitrate`, on the control bus's CAN timing model
   (`hil.bus.timeline`), lockstep's virtual timeline.
+* `hil.faults.sensors`: `encoder_noise`, `encoder_glitch`, `encoder_stuck`, `dac_stuck`,
+  `amp_saturation`, `payload_change`, in the plant; detected by the joint controllers' encoder
+  plausibility checks, the amplifiers' current-limit flags, or only by what they cause.
 
 Every fault's window is in cycles (`at_s` / `duration_s` are converted with the period), so a
 lockstep run is a pure function of (config, seed), the stack equals `hil simulate`, and the record
@@ -23,10 +26,10 @@ import numpy as np
 from hil.bus.codec import Codec, FrameError
 from hil.config import RunConfig
 from hil.errors import ConfigError
-from hil.faults import timing
+from hil.faults import sensors, timing
 
 # kind -> the module that checks and records it.
-FAMILIES: dict[str, ModuleType] = {kind: mod for mod in (timing,) for kind in mod.KINDS}
+FAMILIES: dict[str, ModuleType] = {kind: mod for mod in (timing, sensors) for kind in mod.KINDS}
 
 
 def check_frame_name(key: str, name: str, codec: Codec) -> None:
@@ -67,7 +70,9 @@ def fault_record(cfg: RunConfig, arrays: dict[str, np.ndarray]) -> list[dict]:
                      "detected_cycle": None, "detection_latency_cycles": None, "detected_by": None}
         FAMILIES[f.kind].record(f, cfg, arrays, rec)
         if rec["detected_cycle"] is not None:
-            rec["detection_latency_cycles"] = rec["detected_cycle"] - first
+            # From the first cycle it acted (a fault with a probability may start late).
+            start = rec.get("first_acted_cycle")
+            rec["detection_latency_cycles"] = rec["detected_cycle"] - (first if start is None else start)
         # The reactions: joint controllers latched in their safe state (watchdog), and the run's end.
         rec["safe_state_cycle"] = {jn: c for jn, c in safe_at.items() if c >= first} or None
         rec["stopped_at_cycle"] = ran - 1 if ran < n and ran - 1 >= first else None

@@ -14,11 +14,19 @@ import time
 
 import numpy as np
 
-from hil.arm.drive import count_difference, dac_code, encoder_angle
+from hil.arm.drive import count_difference, dac_code, dac_torque, encoder_angle
 from hil.arm.model import ArmModel
 from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import commanded_acceleration, parse_scheme
+from hil.faults.sensors import (
+    CHECK_JUMP,
+    CHECK_STUCK,
+    EMCY_ENCODER_JUMP,
+    EMCY_ENCODER_STUCK,
+    EMCY_SATURATION,
+    jump_limit_counts,
+)
 from hil.node import NEVER, Frame, NodeBase, unwrap16
 
 EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE = 0, 1, 2
@@ -42,6 +50,15 @@ class JointCtrl(NodeBase):
         self.policy = cfg.controller.miss_policy
         self.hb_every = cfg.timing.heartbeat_cycles
         self.deadline_s = cfg.timing.deadline_us * 1e-6
+        # The encoder plausibility checks (hil.faults.sensors): the bound on a second difference of the
+        # counts, and the torque (N m) above which a count that does not move is a stuck encoder.
+        lim = float(arm.torque_limit[j])
+        self.jump_max = jump_limit_counts(cfg, lim, self.J, self.cpr, j)
+        self.stuck_cycles = cfg.safety.encoder_stuck_cycles
+        self.stuck_nm = cfg.safety.encoder_stuck_torque * lim
+        self.prev_step: float | None = None  # the count difference of the cycle before
+        self.stuck_n = 0  # consecutive cycles without a count change under a large torque
+        self.jump = 0.0  # the second difference found implausible (counts)
         fc = cfg.controller.velocity_filter_hz
         self.alpha = math.exp(-2 * math.pi * fc * self.T) if fc > 0 else 0.0
         sfx = f"_J{joint}"
@@ -51,6 +68,7 @@ class JointCtrl(NodeBase):
             "TORQUE_CMD": self.on_torque,
             "SETPOINT" + sfx: self.on_setpoint,
             "ENCODER" + sfx: self.on_encoder,
+            "EMCY_PLANT": self.on_plant_emcy,  # the amplifier's status line (its current-limit flag)
         }
         # Setpoints come a cycle ahead, from the supervisor that sends SYNC: they wait in a mailbox
         # and are read when SYNC wakes the controller. So does the encoder count in realtime (it is
@@ -91,6 +109,7 @@ class JointCtrl(NodeBase):
             "code": np.full(n, np.nan),
             "miss": np.zeros(n, dtype=np.int8),
             "safe": np.zeros(n, dtype=np.int8),
+            "enc_check": np.zeros(n, dtype=np.int8),  # what the plausibility check found (CHECK_*)
         }
 
     # -- frames -------------------------------------------------------------
@@ -104,6 +123,12 @@ class JointCtrl(NodeBase):
         self.sp[k & 3] = (f.q_d, f.qd_d, f.qdd_d)
         self.sp_cycle[k & 3] = k
         return self._try_compute(now)
+
+    def on_plant_emcy(self, f: Frame, now: float) -> list[Frame]:
+        """This joint's amplifier limits its current (or stopped): reported on the control bus."""
+        if f.code != EMCY_SATURATION or f.joint != self.j + 1:
+            return []
+        return [self.emcy(EMCY_SATURATION, f.cycle, self.j + 1, f.info)]
 
     def on_sync(self, f: Frame, now: float) -> list[Frame]:
         k = f.cycle
@@ -173,7 +198,8 @@ class JointCtrl(NodeBase):
             # Realtime, setpoint late: the newest one there is (the ring holds four cycles).
             q_d, qd_d, qdd_d = self.sp[self.sp_cycle.index(max(self.sp_cycle))]
         q = encoder_angle(self.enc, self.cpr)
-        if fresh:
+        check = self._check_encoder(k) if fresh and not self.safe else 0
+        if fresh and check != CHECK_JUMP:  # an implausible reading does not feed the velocity
             if self.prev_enc is None:
                 raw = 0.0
             else:
@@ -189,6 +215,8 @@ class JointCtrl(NodeBase):
             tr = self.tr
             tr["enc"][k], tr["q"][k], tr["qd_est"][k], tr["u"][k] = self.enc, q, self.qd_est, self.u
         out: list[Frame] = [self._State(cycle=k & 0xFFFF, enc_count=self.enc, qd_est=self.qd_est, u=self.u)]
+        if check:
+            out.append(self._encoder_fault(k, check))
         if self.safe:
             out.append(self._write_dac(k, self._safe_code(q)))
         elif self.scheme.uses_dynamics:
@@ -197,6 +225,38 @@ class JointCtrl(NodeBase):
             out.append(self._write_dac(k, self._ijc_code()))
         self.timing.record(k, (now - self.sync_time) * 1e6, (time.perf_counter() - t0) * 1e6)
         return out
+
+    def _check_encoder(self, k: int) -> int:
+        """The plausibility of this cycle's fresh count against the last ones (CHECK_*, 0 if plausible):
+        a second difference no torque the joint has could cause in one cycle is a jump; no count change
+        for `stuck_cycles` while the torque written is large, a stuck encoder."""
+        if self.prev_enc is None:
+            return 0
+        consecutive = k - self.prev_enc_cycle == 1
+        d = count_difference(self.enc, self.prev_enc, self.cpr)
+        found = 0
+        if consecutive and self.prev_step is not None and abs(d - self.prev_step) > self.jump_max:
+            found = CHECK_JUMP
+            self.jump = abs(d - self.prev_step)
+        self.prev_step = d if consecutive and not found else None
+        if consecutive and d == 0.0 and abs(dac_torque(self.last_code, self.fs, self.bits)) >= self.stuck_nm:
+            self.stuck_n += 1
+        else:
+            self.stuck_n = 0
+        if not found and self.stuck_n >= self.stuck_cycles:
+            found = CHECK_STUCK
+        if found and k < self.n_cycles:
+            self.tr["enc_check"][k] = found
+        return found
+
+    def _encoder_fault(self, k: int, check: int) -> Frame:
+        """An implausible encoder: zero torque latched (a hold PD needs an encoder it can trust), like a
+        drive's encoder error; its EMCY tells the supervisor, which stops the run."""
+        self.safe, self.safe_cycle, self.safe_kind = True, k, "zero"
+        self.waiting = False
+        if check == CHECK_JUMP:
+            return self.emcy(EMCY_ENCODER_JUMP, k, self.j + 1, min(int(self.jump), 255))
+        return self.emcy(EMCY_ENCODER_STUCK, k, self.j + 1, min(self.stuck_n, 255))
 
     def _ijc_code(self) -> float:
         return dac_code(self.J * self.u, self.fs, self.bits, self.quantize)

@@ -7,8 +7,24 @@ import numpy as np
 from hil.arm.drive import dac_torque, encoder_count
 from hil.arm.model import ArmModel
 from hil.config import PlantSection
+from hil.faults.sensors import SensorFaults
 from hil.plant import physics
 from hil.plant.noise import gaussian
+
+
+def _point_mass(mass: np.ndarray, com: np.ndarray, inertia: np.ndarray, link: int, mp: float,
+                cp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A point mass on a link, merged by the parallel-axis theorem (new arrays)."""
+    m6, c6 = mass[link], com[link]
+    c = (m6 * c6 + mp * cp) / (m6 + mp)
+    I = inertia[link].copy()
+    for m, x in ((m6, c6 - c), (mp, cp - c)):
+        I += m * (x @ x * np.eye(3) - np.outer(x, x))
+    mass, com, inertia = mass.copy(), com.copy(), inertia.copy()
+    mass[link] = m6 + mp
+    com[link] = c
+    inertia[link] = I
+    return mass, com, inertia
 
 
 def true_arm(nominal: ArmModel, cfg: PlantSection) -> ArmModel:
@@ -19,25 +35,22 @@ def true_arm(nominal: ArmModel, cfg: PlantSection) -> ArmModel:
     inertia = nominal.inertia * (1.0 + ie)[:, None, None]
     com = nominal.com.copy()
     if cfg.payload_kg > 0:
-        # A point mass on the last link, merged by the parallel-axis theorem.
-        mp, cp = cfg.payload_kg, np.asarray(cfg.payload_com_m)
-        m6, c6 = mass[-1], com[-1]
-        c = (m6 * c6 + mp * cp) / (m6 + mp)
-        I = inertia[-1].copy()
-        for m, x in ((m6, c6 - c), (mp, cp - c)):
-            I += m * (x @ x * np.eye(3) - np.outer(x, x))
-        mass = mass.copy()
-        mass[-1] = m6 + mp
-        com[-1] = c
-        inertia = inertia.copy()
-        inertia[-1] = I
+        # A point mass on the last link.
+        mass, com, inertia = _point_mass(mass, com, inertia, -1, cfg.payload_kg, np.asarray(cfg.payload_com_m))
     return nominal.replace(mass=mass, inertia=inertia, com=com)
+
+
+def with_payload(arm: ArmModel, link: int, kg: float, com_m: tuple[float, float, float]) -> ArmModel:
+    """The arm with a point mass added on `link` (0-based): a `payload_change` fault."""
+    mass, com, inertia = _point_mass(arm.mass, arm.com, arm.inertia, link, kg, np.asarray(com_m, dtype=float))
+    return arm.replace(mass=mass, inertia=inertia, com=com)
 
 
 class Plant:
     """Integrates the true arm over each period; reads DAC codes, gives encoder counts."""
 
-    def __init__(self, nominal: ArmModel, cfg: PlantSection, period: float, seed: int = 0) -> None:
+    def __init__(self, nominal: ArmModel, cfg: PlantSection, period: float, seed: int = 0,
+                 faults: SensorFaults | None = None) -> None:
         self.arm = true_arm(nominal, cfg)
         self.cfg = cfg
         self.period = period
@@ -60,6 +73,16 @@ class Plant:
         self._bits = [int(x) for x in nominal.dac_bits]
         self._lim = [float(x) for x in nominal.torque_limit]
         self._cpr = [int(x) for x in nominal.encoder_counts]
+        # Sensor and actuator faults (hil.faults.sensors), and what they need: the code each DAC holds,
+        # each encoder's count for the cycle before the one being published, the arms with a payload.
+        self.faults = faults if faults is not None and faults.any else None
+        self.sat = [False] * n  # each amplifier's current-limit flag for the code applied last
+        self._held = [0.0] * n
+        self._pub_cycle = [-1] * n
+        self._pub = [0.0] * n
+        self._prev_pub: list[float | None] = [None] * n
+        self._payload = [(a, with_payload(self.arm, f.joint - 1, f.payload_kg, f.com_m).P)
+                         for a, f in (faults.payload if faults is not None else ())]
         # Load the compiled integrator now (on a copy of the state), not in the first cycle.
         x0 = self.x.copy()
         self.step()
@@ -80,15 +103,25 @@ class Plant:
         ta = self.x[2 * n : 3 * n] if self.cfg.amp_time_constant_s > 0 else self.tau_cmd
         return np.where(self.prm[physics.PW] > 0, self.x[3 * n : 4 * n], ta)
 
-    def set_dac(self, j: int, code: float) -> None:
-        """The amplifier's torque for a DAC code, clipped at its current limit."""
-        tau = dac_torque(code, self._fs[j], self._bits[j])
+    def set_dac(self, j: int, code: float, cycle: int = -1) -> None:
+        """The amplifier's torque for cycle's DAC code, clipped at its current limit (which raises
+        its current-limit flag, `sat`)."""
         lim = self._lim[j]
+        if self.faults is not None:
+            code = self.faults.dac_code(j, cycle, code, self._held[j])
+            lim = self.faults.current_limit(j, cycle, lim)
+        self._held[j] = code
+        tau = dac_torque(code, self._fs[j], self._bits[j])
+        self.sat[j] = abs(tau) > lim
         self.tau_cmd[j] = min(max(tau, -lim), lim)
 
-    def step(self) -> None:
+    def step(self, cycle: int = -1) -> None:
+        P = self.arm.P
+        for a, P_payload in self._payload:
+            if a.acts(cycle):
+                P = P_payload
         physics.step_k(
-            self.arm.P, self.ws.W, self.ws.D, self.x, self.tau_cmd, self.prm,
+            P, self.ws.W, self.ws.D, self.x, self.tau_cmd, self.prm,
             self.cfg.amp_time_constant_s, self.period, self.cfg.substeps, self.S,
         )
 
@@ -97,4 +130,15 @@ class Plant:
         q = float(self.x[j])
         if self.cfg.encoder_noise_counts > 0:
             q += gaussian(self.seed, cycle, j) * self.cfg.encoder_noise_counts * 2 * np.pi / self._cpr[j]
-        return encoder_count(q, self._cpr[j], self.cfg.encoder_quantization)
+        faults = self.faults
+        if faults is None:
+            return encoder_count(q, self._cpr[j], self.cfg.encoder_quantization)
+        q += faults.noise_counts(j, cycle) * 2 * np.pi / self._cpr[j]
+        c = encoder_count(q, self._cpr[j], self.cfg.encoder_quantization)
+        if cycle != self._pub_cycle[j]:
+            # A new cycle: the count published for the one before is what a stuck encoder repeats
+            # (the plant publishes cycle 0's counts again and again before the run).
+            self._prev_pub[j] = self._pub[j] if self._pub_cycle[j] >= 0 else None
+        c = faults.reading(j, cycle, c, self._cpr[j], self._prev_pub[j])
+        self._pub_cycle[j], self._pub[j] = cycle, c
+        return c

@@ -13,6 +13,7 @@ import numpy as np
 from hil.arm.model import ArmModel
 from hil.bus.codec import Codec
 from hil.config import RunConfig
+from hil.faults.sensors import EMCY_SATURATION, SAT_CLEAR_CYCLES, SensorFaults
 from hil.node import Frame, NodeBase, unwrap16
 from hil.plant.model import Plant
 
@@ -20,8 +21,9 @@ from hil.plant.model import Plant
 class PlantNode(NodeBase):
     def __init__(self, cfg: RunConfig, arm: ArmModel, n_cycles: int, codec: Codec) -> None:
         super().__init__("plant", n_cycles, codec)
-        self.plant = Plant(arm, cfg.plant, cfg.run.period_s, seed=cfg.run.seed)
         n = self.n = arm.n
+        self.plant = Plant(arm, cfg.plant, cfg.run.period_s, seed=cfg.run.seed,
+                           faults=SensorFaults(cfg, n_cycles, n) if cfg.faults else None)
         self.names = [f"DAC_J{j}" for j in range(1, n + 1)]
         self.index = {nm: j for j, nm in enumerate(self.names)}
         self.handlers = {"RUN_CONTROL": self.on_run_control, **dict.fromkeys(self.names, self.on_dac)}
@@ -35,7 +37,11 @@ class PlantNode(NodeBase):
             "qd_true": np.full((n_cycles + 1, n), np.nan),
             "tau_cmd": np.full((n_cycles, n), np.nan),
             "enc_true": np.full((n_cycles + 1, n), np.nan),
+            # Each amplifier's current-limit flag: it clipped the torque of that cycle's code.
+            "sat": np.zeros((n_cycles, n), dtype=np.int8),
         }
+        self.sat_since = [-1] * n  # the cycle each joint's amplifier started limiting, -1: it is not
+        self.sat_last = [-1] * n  # the last cycle it limited
         self._record_state(0)
 
     def _record_state(self, k: int) -> None:
@@ -67,7 +73,7 @@ class PlantNode(NodeBase):
         if k < self.cycle:
             self.timing.late_frames += 1
             return out
-        self.plant.set_dac(j, float(f.code))
+        self.plant.set_dac(j, float(f.code), k)
         if not self.have[j]:
             self.have[j] = True
             self.n_have += 1
@@ -80,14 +86,35 @@ class PlantNode(NodeBase):
         k = self.cycle
         if k < self.n_cycles:
             self.tr["tau_cmd"][k] = self.plant.tau_cmd
-        self.plant.step()
+        self.plant.step(k)
         self.have = [False] * self.n
         self.n_have = 0
         self.cycle = k + 1
         self._record_state(k + 1)
-        out = self._encoders(k + 1)
+        out = self._encoders(k + 1) + self._saturation(k)
         self.timing.record(k, 0.0, (time.perf_counter() - t0) * 1e6)
         return out + self.periodic_heartbeat(k + 1)
+
+    def _saturation(self, k: int) -> list[Frame]:
+        """The amplifiers' current-limit flags of cycle k, on the wiring as EMCY_PLANT (SATURATION, the
+        joint), as a drive's status line reaches its joint controller, which reports it on the control
+        bus: info 0 when one starts limiting; once it has been clear for SAT_CLEAR_CYCLES, the
+        episode's length in cycles, in the frame of its first clear cycle."""
+        out: list[Frame] = []
+        for j, on in enumerate(self.plant.sat):
+            since = self.sat_since[j]
+            if on:
+                if k < self.n_cycles:
+                    self.tr["sat"][k, j] = 1
+                self.sat_last[j] = k
+                if since < 0:
+                    self.sat_since[j] = k
+                    out.append(self.emcy(EMCY_SATURATION, k, j + 1, 0))
+            elif since >= 0 and k - self.sat_last[j] >= SAT_CLEAR_CYCLES:
+                self.sat_since[j] = -1
+                end = self.sat_last[j] + 1
+                out.append(self.emcy(EMCY_SATURATION, end, j + 1, min(end - since, 255)))
+        return out
 
     def traces(self) -> dict[str, np.ndarray]:
         return dict(self.tr)

@@ -52,6 +52,7 @@ def load_run(cfg: RunConfig) -> tuple[RunConfig, ArmModel, Trajectory]:
     check_per_joint(cfg, arm.n, list(arm.J))
     eff = effective_config(cfg, arm.n)
     traj = make_trajectory(eff, arm.n)
+    check_limits(eff, arm, traj)
     if eff.faults:
         from hil.faults import check_faults
 
@@ -59,6 +60,20 @@ def load_run(cfg: RunConfig) -> tuple[RunConfig, ArmModel, Trajectory]:
     result = (eff, arm, traj)
     _last = (cfg, result)
     return result
+
+
+def check_limits(cfg: RunConfig, arm: ArmModel, traj: Trajectory) -> None:
+    """The trajectory must stay clear of the joint limits' e-stop margin, or the run would stop at once."""
+    margin = cfg.safety.limit_margin_rad
+    for j in range(arm.n):
+        lo, hi = float(arm.q_lower[j]) + margin[j], float(arm.q_upper[j]) - margin[j]
+        q = traj.q[:, j]
+        if q.min() < lo or q.max() > hi:
+            worst = float(q.min() if q.min() < lo else q.max())
+            raise ConfigError("safety.limit_margin_rad",
+                              f"the {cfg.run.trajectory} trajectory takes joint {j + 1} to {worst:+.3f} rad, "
+                              f"past its limit minus the margin [{lo:+.3f}, {hi:+.3f}] (the arm's joint limits: "
+                              f"joint_lower_rad / joint_upper_rad)")
 
 
 def make_timeline(cfg: RunConfig, n: int, codec: Codec, n_cycles: int) -> Timeline:
@@ -75,7 +90,8 @@ def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec
     n_cycles = traj.n_steps
     codec = codec or default_codec()
     if role == "supervisor":
-        return Supervisor(cfg, traj, node_names(arm.n), codec, [int(c) for c in arm.encoder_counts])
+        return Supervisor(cfg, traj, node_names(arm.n), codec, [int(c) for c in arm.encoder_counts],
+                          (arm.q_lower.tolist(), arm.q_upper.tolist()))
     if role == "dynamics":
         return Dynamics(cfg, arm, n_cycles, make_timeline(cfg, arm.n, codec, n_cycles), codec)
     if role == "plant":

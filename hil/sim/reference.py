@@ -10,6 +10,7 @@ from hil.bus.codec import default_codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
 from hil.faults import fault_record
+from hil.faults.sensors import saturation_summary
 from hil.sim import trace
 from hil.sim.build import build_node, load_run, node_names
 from hil.sim.engine import LocalEngine
@@ -43,6 +44,7 @@ class Trace:
             "deadline": trace.deadline_summary(self.arrays, cfg.timing.deadline_us, scheme.uses_dynamics),
             "bus": self.bus_load,
             **({"faults": fault_record(cfg, self.arrays)} if cfg.faults else {}),
+            **({"saturation": saturation_summary(self.arrays, cfg.run.period_s)} if "sat" in self.arrays else {}),
             **({"events": self.events} if self.events is not None else {}),
         }
 

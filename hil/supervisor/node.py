@@ -21,6 +21,7 @@ from hil.arm.drive import encoder_angle
 from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
+from hil.faults.sensors import EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK, EMCY_JOINT_LIMIT, EMCY_SATURATION
 from hil.node import COMMANDS, IDLE_S, NEVER, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
 from hil.trajectory import Trajectory
 
@@ -28,14 +29,22 @@ SETPOINT_PHASE = 0.6  # realtime: setpoints go out at 60 % of the period, after 
 START_DELAY_S = 0.02  # realtime: cycle 0 starts this long after START, once every node has it
 STATS_WAIT_S = 2.0  # after the run: how long to wait for every node's STATS before SHUTDOWN
 STATS_POLL_S = 0.005
-EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state"}
+EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state",
+             EMCY_SATURATION: "amplifier saturated (current limit)",
+             EMCY_ENCODER_JUMP: "encoder jump (implausible reading): zero torque latched",
+             EMCY_ENCODER_STUCK: "encoder stuck (no count change under a large torque): zero torque latched"}
 EMCY_SAFE_STATE = 2
+# A joint that reports one of these no longer follows the trajectory: the supervisor e-stops.
+ESTOP_CODES = frozenset({EMCY_SAFE_STATE, EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK})
+# The `estop` trace: why the run was stopped, in the cycle it was (hil.faults.sensors.STOP_REASONS).
+STOP_FOLLOWING, STOP_SAFE_STATE, STOP_LIMIT, STOP_HEARTBEAT, STOP_STALLED = 1, 2, 3, 4, 5
 MAX_EVENTS = 10_000
 
 
 class Supervisor(NodeBase):
     def __init__(self, cfg: RunConfig, traj: Trajectory, nodes: list[str], codec: Codec,
-                 encoder_counts: list[int] | None = None) -> None:
+                 encoder_counts: list[int] | None = None,
+                 limits: tuple[list[float], list[float]] | None = None) -> None:
         super().__init__("supervisor", traj.n_steps, codec)
         self.traj = traj
         self.n = traj.n_joints
@@ -69,6 +78,13 @@ class Supervisor(NodeBase):
         # The e-stop on following error: each joint's reported count against the setpoint of its cycle.
         self.cpr = [int(c) for c in (encoder_counts or [65536] * self.n)]
         self.e_max = [float(x) for x in cfg.safety.following_error_rad]
+        # The e-stop on the joint limits: a reported position within the margin of one (no limits: none).
+        lower, upper = limits or ([-np.inf] * self.n, [np.inf] * self.n)
+        margin = cfg.safety.limit_margin_rad
+        self.q_stop_lo = [float(lo) + m for lo, m in zip(lower, margin, strict=True)]
+        self.q_stop_hi = [float(hi) - m for hi, m in zip(upper, margin, strict=True)]
+        self.q_limits = [(float(lo), float(hi)) for lo, hi in zip(lower, upper, strict=True)]
+        self.stopped = np.zeros(traj.n_steps, dtype=np.int8)  # STOP_*, in the cycle the run was stopped
         self.handlers = {
             **dict.fromkeys(self.hb_names, self.on_heartbeat),
             **dict.fromkeys(self.stats_names, self.on_stats),
@@ -119,7 +135,9 @@ class Supervisor(NodeBase):
         """Lockstep: cycle 0 (realtime releases every cycle from its timer)."""
         return [] if self.realtime else self._release(0, now)
 
-    def stop(self, now: float, reason: str = "done") -> list[Frame]:
+    def stop(self, now: float, reason: str = "done", code: int = 0) -> list[Frame]:
+        if code and 0 <= self.cycle < self.n_cycles:
+            self.stopped[self.cycle] = code
         self.state = "STOP" if reason == "done" else "FAULT"
         self.exit_code = 0 if reason == "done" else 1
         self.finished = True
@@ -211,11 +229,11 @@ class Supervisor(NodeBase):
                 for p, seen in self.peer_seen.items():
                     if now - seen > self.hb_timeout:
                         self.event(now, "fault", f"{p}: heartbeat lost for {now - seen:.2f} s")
-                        return out + self.stop(now, reason=f"{p} lost")
+                        return out + self.stop(now, reason=f"{p} lost", code=STOP_HEARTBEAT)
             elif now - self.t_progress > self.stall_timeout:
                 self.event(now, "fault", f"stalled: no cycle completed for {now - self.t_progress:.1f} s "
                                          f"(timing.stall_timeout_s) at cycle {self.cycle}")
-                return out + self.stop(now, reason="stalled")
+                return out + self.stop(now, reason="stalled", code=STOP_STALLED)
         return out
 
     def _heartbeats_lost(self, now: float) -> list[Frame]:
@@ -224,7 +242,7 @@ class Supervisor(NodeBase):
             if self.cycle - seen > self.hb_timeout_cycles:
                 self.event(now, "fault", f"{p}: heartbeat lost for {self.cycle - seen} cycles "
                                          f"({(self.cycle - seen) * self.T:.2f} s of run time)")
-                return self.stop(now, reason=f"{p} lost")
+                return self.stop(now, reason=f"{p} lost", code=STOP_HEARTBEAT)
         return []
 
     # -- frames -----------------------------------------------------------------
@@ -236,11 +254,14 @@ class Supervisor(NodeBase):
         if j is not None:
             k = unwrap16(f.cycle, max(self.cycle, 0))
             if 0 <= k < self.n_cycles:
-                e = self._q[k][j] - encoder_angle(float(f.enc_count), self.cpr[j])
+                q = encoder_angle(float(f.enc_count), self.cpr[j])
+                e = self._q[k][j] - q
                 if abs(e) > self.e_max[j]:
                     self.event(now, "fault", f"joint_{j + 1}: following error {e:+.4f} rad at cycle {k} "
                                              f"(limit {self.e_max[j]:g} rad): e-stop")
-                    return self.stop(now, reason=f"joint_{j + 1} following error")
+                    return self.stop(now, reason=f"joint_{j + 1} following error", code=STOP_FOLLOWING)
+                if not self.q_stop_lo[j] <= q <= self.q_stop_hi[j]:
+                    return self._limit_stop(now, j, k, q)
             if self.realtime:
                 return []
         if unwrap16(f.cycle, max(self.cycle, 0)) != self.cycle:
@@ -254,9 +275,22 @@ class Supervisor(NodeBase):
             self.cycle += 1
             return self.stop(now)
         if self.estop is not None and self.cycle >= self.estop[0]:
-            return self.stop(now, reason=self.estop[1])
+            return self.stop(now, reason=self.estop[1], code=STOP_SAFE_STATE)
         lost = self._heartbeats_lost(now)
         return lost or self._release(self.cycle + 1, now)
+
+    def _limit_stop(self, now: float, j: int, k: int, q: float) -> list[Frame]:
+        """E-stop: joint j is within `safety.limit_margin_rad` of a position limit (event kind "limit",
+        and EMCY JOINT_LIMIT from the supervisor on the control bus)."""
+        lo, hi = self.q_limits[j]
+        side = hi if q > self.q_stop_hi[j] else lo
+        self.events.append({"cycle": k, "t": k * self.T, "wall": now, "kind": "limit", "joint": j + 1,
+                            "q_rad": q, "limit_rad": side,
+                            "text": f"joint_{j + 1}: at {q:+.4f} rad in cycle {k}, within "
+                                    f"{abs(side - (self.q_stop_hi[j] if side == hi else self.q_stop_lo[j])):g} rad "
+                                    f"of its limit {side:+g} rad: e-stop"})
+        return [self.emcy(EMCY_JOINT_LIMIT, k, j + 1, 0),
+                *self.stop(now, reason=f"joint_{j + 1} limit", code=STOP_LIMIT)]
 
     def on_heartbeat(self, f: Frame, now: float) -> list[Frame]:
         peer = self.hb_names[f.NAME]
@@ -275,10 +309,12 @@ class Supervisor(NodeBase):
     def on_emcy(self, f: Frame, now: float) -> list[Frame]:
         peer = self.emcy_names[f.NAME]
         what = f"error reset after {f.info} cycles" if f.code == 0 else EMCY_TEXT.get(f.code, f"code {f.code}")
+        if f.code == EMCY_SATURATION and f.info:
+            what = f"amplifier saturation ended after {f.info}{'+' if f.info == 255 else ''} cycles"
         if len(self.events) < MAX_EVENTS:
             self.events.append({"cycle": f.cycle, "t": f.cycle * self.T, "wall": now, "kind": "emcy",
                                 "text": f"{peer}: {what}", "code": f.code, "joint": f.joint})
-        if f.code == EMCY_SAFE_STATE and self.state == "RUN" and not self.finished:
+        if f.code in ESTOP_CODES and self.state == "RUN" and not self.finished:
             # A joint in its safe state no longer follows the trajectory: stop the run (e-stop). In
             # lockstep at the end of the cycle after the EMCY's, whenever this process happens to read
             # it, so that the stack stops where the reference does; in realtime at once.
@@ -298,4 +334,5 @@ class Supervisor(NodeBase):
 
     def traces(self) -> dict[str, np.ndarray]:
         tr = self.traj
-        return {"t": np.asarray(tr.t), "q_d": np.asarray(tr.q), "qd_d": np.asarray(tr.qd), "qdd_d": np.asarray(tr.qdd)}
+        return {"t": np.asarray(tr.t), "q_d": np.asarray(tr.q), "qd_d": np.asarray(tr.qd), "qdd_d": np.asarray(tr.qdd),
+                "estop": self.stopped}
