@@ -145,8 +145,8 @@ class SafetySection(_Strict):
     # A jump: the change of the per-cycle count step beyond this many counts, more than the joint can
     # accelerate in one cycle. None: 2 (torque_limit / J) T^2 counts plus 32 for quantization and noise.
     encoder_jump_counts: PerJoint | None = None
-    # Stuck: the count unchanged for this many cycles in a row while the torque written is at least
-    # this fraction of the joint's torque limit.
+    # Stuck: the count unchanged for this many cycles in a row while the torque the joint controller
+    # asks for its joint's acceleration (J u) is at least this fraction of the joint's torque limit.
     encoder_stuck_cycles: int = Field(10, ge=2, le=100_000)
     encoder_stuck_torque: float = Field(0.5, gt=0.0, le=1.0)
 
