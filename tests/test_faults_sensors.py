@@ -307,3 +307,19 @@ def test_bad_sensor_fault_configs_exit_2_naming_the_key(tmp_path: Path, capsys: 
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and key in err[0], err
     assert not (tmp_path / "never" / "summary.json").exists()
+
+
+@pytest.mark.parametrize(("name", "detected", "latency", "stopped"), [
+    ("encoder_glitch", 600, 0, 601),
+    ("encoder_stuck", 238, 88, 239),
+    ("dac_stuck", 847, 447, 847),
+    ("amp_saturation", 150, 150, 790),
+    ("payload_change", 378, 78, 426),
+])
+def test_the_shipped_examples_do_what_docs_faults_md_says(name: str, detected: int, latency: int, stopped: int) -> None:
+    s = simulate(load_config(CONFIGS / "faults" / f"{name}.toml")).summary()
+    (rec,) = s["faults"]
+    assert (rec["detected_cycle"], rec["detection_latency_cycles"], rec["stopped_at_cycle"]) == (
+        detected, latency, stopped)
+    if name == "amp_saturation":
+        assert rec["first_effect_cycle"] == 150 and [e["kind"] for e in s["events"]].count("limit") == 1

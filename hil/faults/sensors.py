@@ -234,6 +234,8 @@ def record(f: SensorFault, cfg: RunConfig, arrays: dict[str, np.ndarray], rec: d
         rec["saturated_cycles"] = int(cols[start:ran].sum()) if acted else 0
         if isinstance(f, AmpSaturationFault):
             own = (_first(cols != 0, start, ran), f"joint_{f.joint}'s amplifier current-limit flag (EMCY SATURATION)")
+            # A lower limit matters only once a torque above it is asked for: the flag is up in that cycle.
+            rec["first_effect_cycle"] = own[0]
     how = "none"
     if own[0] is not None:
         rec["detected_cycle"], rec["detected_by"], how = own[0], own[1], "direct"
