@@ -140,3 +140,19 @@ def test_ct_saturation_stops_at_the_joint_limit_in_the_stack(stack_runner, tmp_p
     (lim,) = [e for e in s["events"] if e["kind"] == "limit"]
     assert lim["cycle"] == ran - 1 and lim["joint"] == 2
     assert (18, ran - 1, 2, 0) in _emcy(frames, "SUPERVISOR")  # the e-stop on the bus
+
+
+def test_sensor_faults_act_on_the_wall_clock_in_realtime(stack_runner, tmp_path: Path) -> None:
+    # Realtime: the plant applies the faults to the cycles the DAC frames name, on the release schedule.
+    # A late encoder frame can move the detection by a cycle (the controller computes on a stale count).
+    faults = [{"kind": "encoder_glitch", "joint": 1, "at_cycle": 100, "cycles": 1, "counts": 300},
+              {"kind": "amp_saturation", "joint": 1, "limit_nm": 20.0}]
+    out = tmp_path / "rt"
+    rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.4, "faults": faults}, out, mode="realtime")
+    assert rc == 1 and s is not None, _diag(out)
+    glitch, amp = s["faults"]
+    assert glitch["detection"] == "direct" and 100 <= glitch["detected_cycle"] <= 102
+    assert glitch["stopped_at_cycle"] == glitch["detected_cycle"] and "e-stop" in glitch["reaction"]
+    assert amp["detection"] == "direct" and s["saturation"]["joints"]["joint_1"]["first_cycle"] <= 2
+    frames = decoded(out)
+    assert any(code == 16 for code, *_ in _emcy(frames, "JOINT_1"))

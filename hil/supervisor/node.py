@@ -320,7 +320,7 @@ class Supervisor(NodeBase):
             # it, so that the stack stops where the reference does; in realtime at once.
             self.event(now, "fault", f"{peer}: in its safe state since cycle {f.cycle}")
             if self.realtime:
-                return self.stop(now, reason=f"{peer} safe state")
+                return self.stop(now, reason=f"{peer} safe state", code=STOP_SAFE_STATE)
             if self.estop is None or f.cycle + 1 < self.estop[0]:
                 self.estop = (f.cycle + 1, f"{peer} safe state")
         return []
