@@ -143,7 +143,8 @@ class SafetySection(_Strict):
     limit_margin_rad: PerJoint = Field(default_factory=lambda: [0.1] * 6)
     # The joint controllers' encoder plausibility checks (docs/faults.md, "Sensor and actuator faults").
     # A jump: the change of the per-cycle count step beyond this many counts, more than the joint can
-    # accelerate in one cycle. None: 2 (torque_limit / J) T^2 counts plus 32 for quantization and noise.
+    # accelerate in one cycle. None: 2 (torque_limit / J) T^2 counts plus 32 for quantization, plus
+    # 8 sqrt(6) plant.encoder_noise_counts for the encoder's specified noise.
     encoder_jump_counts: PerJoint | None = None
     # Stuck: the count unchanged for this many cycles in a row while the torque the joint controller
     # asks for its joint's acceleration (J u) is at least this fraction of the joint's torque limit.

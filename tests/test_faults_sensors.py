@@ -323,3 +323,14 @@ def test_the_shipped_examples_do_what_docs_faults_md_says(name: str, detected: i
         detected, latency, stopped)
     if name == "amp_saturation":
         assert rec["first_effect_cycle"] == 150 and [e["kind"] for e in s["events"]].count("limit") == 1
+
+
+def test_the_jump_bound_allows_for_the_encoders_specified_noise() -> None:
+    # 5 counts of plant noise: second differences of 12 counts (sigma); the bound grows by 8 sigma of them.
+    cfg = load_config().with_overrides(plant={"encoder_noise_counts": 5.0})
+    tr = simulate(cfg)
+    assert not tr["enc_check"].any() and not tr["estop"].any()
+    from hil.faults.sensors import jump_limit_counts
+
+    bound = jump_limit_counts(cfg, 200.0, 12.3, 65536, 0)
+    assert bound == pytest.approx(33.36 + 8 * np.sqrt(6) * 5.0, abs=0.01)

@@ -61,7 +61,8 @@ CHECK_JUMP, CHECK_STUCK = 1, 2
 # The supervisor's `estop` trace: why it stopped the run, in the cycle it stopped.
 STOP_REASONS = {1: "following error", 2: "a joint's safe state (EMCY)", 3: "joint limit margin",
                 4: "heartbeat lost", 5: "stalled"}
-JUMP_SLACK_COUNTS = 32.0  # quantization and noise on top of the physical bound (a second difference)
+JUMP_SLACK_COUNTS = 32.0  # quantization (and what noise there is) on top of the physical bound
+JUMP_NOISE_SIGMAS = 8.0  # of the specified encoder noise's second difference, on top of that
 
 
 @dataclass(frozen=True, slots=True)
@@ -180,12 +181,15 @@ def check(i: int, f: SensorFault, cfg: RunConfig, codec: Codec, n_cycles: int) -
 def jump_limit_counts(cfg: RunConfig, torque_limit: float, J: float, cpr: int, j: int) -> float:
     """The encoder jump check's bound on a second difference of the counts: what joint j's torque limit
     can accelerate J by in one cycle, twice over (J is the diagonal at home: the inertia the joint
-    sees elsewhere differs), plus quantization and noise; or `safety.encoder_jump_counts`."""
+    sees elsewhere differs), plus quantization, plus 8 sigma of the encoder's specified noise
+    (`plant.encoder_noise_counts`; a second difference of three readings has sqrt(6) times its
+    sigma); or `safety.encoder_jump_counts`."""
     given = cfg.safety.encoder_jump_counts
     if given is not None:
         return float(given[j])
     T = cfg.run.period_s
-    return 2.0 * torque_limit / J * T * T * cpr / (2.0 * math.pi) + JUMP_SLACK_COUNTS
+    noise = JUMP_NOISE_SIGMAS * math.sqrt(6.0) * cfg.plant.encoder_noise_counts
+    return 2.0 * torque_limit / J * T * T * cpr / (2.0 * math.pi) + JUMP_SLACK_COUNTS + noise
 
 
 # -- the record ---------------------------------------------------------------------------------------
