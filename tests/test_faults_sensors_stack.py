@@ -34,6 +34,9 @@ def _run(stack_runner, tmp_path: Path, name: str, over: dict) -> tuple[int, dict
     got = assert_equals_reference(out)  # the traces, bit for bit
     frames = decoded(out)  # every frame of both logs decodes with the DBC
     ran = int(np.isfinite(got["u"]).any(axis=1).sum())
+    # Every cycle up to the stop is in every joint's traces and the plant's, none after it.
+    assert np.isfinite(got["u"][:ran]).all() and np.isnan(got["u"][ran:]).all()
+    assert np.isfinite(got["q_true"][:ran + 1]).all() and np.isfinite(got["tau_cmd"][:ran]).all()
     assert [sig["cycle"] for _, sig in of(frames["ctrl"], "SYNC")] == list(range(ran))
     for b in ("ctrl", "wiring"):
         assert s["bus"][b]["frames"] == len(frames[b])  # the tap logged every frame it counted
