@@ -80,7 +80,7 @@ class Supervisor(NodeBase):
         self.e_max = [float(x) for x in cfg.safety.following_error_rad]
         # The e-stop on the joint limits: a reported position within the margin of one (no limits: none).
         lower, upper = limits or ([-np.inf] * self.n, [np.inf] * self.n)
-        margin = cfg.safety.limit_margin_rad
+        margin = self.margin = [float(m) for m in cfg.safety.limit_margin_rad]
         self.q_stop_lo = [float(lo) + m for lo, m in zip(lower, margin, strict=True)]
         self.q_stop_hi = [float(hi) - m for hi, m in zip(upper, margin, strict=True)]
         self.q_limits = [(float(lo), float(hi)) for lo, hi in zip(lower, upper, strict=True)]
@@ -286,8 +286,7 @@ class Supervisor(NodeBase):
         side = hi if q > self.q_stop_hi[j] else lo
         self.events.append({"cycle": k, "t": k * self.T, "wall": now, "kind": "limit", "joint": j + 1,
                             "q_rad": q, "limit_rad": side,
-                            "text": f"joint_{j + 1}: at {q:+.4f} rad in cycle {k}, within "
-                                    f"{abs(side - (self.q_stop_hi[j] if side == hi else self.q_stop_lo[j])):g} rad "
+                            "text": f"joint_{j + 1}: at {q:+.4f} rad in cycle {k}, within {self.margin[j]:g} rad "
                                     f"of its limit {side:+g} rad: e-stop"})
         return [self.emcy(EMCY_JOINT_LIMIT, k, j + 1, 0),
                 *self.stop(now, reason=f"joint_{j + 1} limit", code=STOP_LIMIT)]
