@@ -205,11 +205,13 @@ def test_slow_dynamics_misses_counted(base: RunConfig, schemes: dict[str, Trace]
     six JOINT_STATEs, TORQUE_CMD: 539 us) is past the 1 ms deadline on every cycle."""
     out = {}
     for policy in ("hold", "ijc", "zero"):
-        # Every torque late: the watchdog and the following-error e-stop are set out of reach (the arm
-        # stays home), this test is about the miss policies.
+        # Every torque late: the watchdog, the following-error e-stop and the stuck-encoder check (the
+        # arm stays home however hard it is asked to move) are set out of reach; this test is about the
+        # miss policies.
         cfg = base.with_overrides(timing={"dynamics_compute_us": 1000.0, "dynamics_jitter_us": 100.0},
                                   controller={"miss_policy": policy},
-                                  safety={"watchdog_cycles": 100_000, "following_error_rad": [100.0] * 6})
+                                  safety={"watchdog_cycles": 100_000, "following_error_rad": [100.0] * 6,
+                                          "encoder_stuck_cycles": 100_000})
         tr = simulate(cfg)
         d = tr.summary()["deadline"]
         N = tr["q_d"].shape[0]
