@@ -74,3 +74,36 @@ def print_summary(s: dict, title: str = "hil", console: Console | None = None) -
                                                     if ld.get("data_bitrate") else "")
         con.print(f"bus {bus} ({rate}): load mean {100 * ld['mean']:.1f} %, p99 {100 * ld['p99']:.1f} %, "
                   f"max {100 * ld['max']:.1f} % of the {1e3 * period:g} ms cycle")
+    print_faults(s, con)
+
+
+# Events a reader wants to see after a run; the per-node state changes are in summary.json.
+_SHOWN_EVENTS = ("run", "emcy", "fault", "limit", "node", "restart")
+
+
+def print_faults(s: dict, console: Console | None = None, max_events: int = 12) -> None:
+    """What was injected, what detected it and what the run did: the summary's `faults`, `events`."""
+    con = console or Console()
+    faults = s.get("faults") or []
+    if faults:
+        t = Table(title="faults")
+        t.add_column("#", justify="right")
+        t.add_column("kind", no_wrap=True)
+        t.add_column("cycles", justify="right")
+        t.add_column("detected (latency)", justify="right")
+        t.add_column("reaction", overflow="fold")
+        for f in faults:
+            det = f.get("detected_cycle")
+            det_s = "no" if det is None else f"{det} ({f.get('detection_latency_cycles')})"
+            stop = f.get("stopped_at_cycle")
+            reaction = f.get("reaction") or ("" if stop is None else f"stopped at cycle {stop}")
+            if not f.get("injected", True):
+                reaction = f"not injected: {f.get('acts_on')}"
+            t.add_row(str(f["index"]), f["kind"], f"{f['first_cycle']}-{f['last_cycle']}", det_s, reaction or "-")
+        con.print(t)
+    events = [e for e in s.get("events") or [] if e.get("kind") in _SHOWN_EVENTS and e.get("cycle", 0) >= 0]
+    if faults or any(e.get("kind") != "run" for e in events):
+        for e in events[:max_events]:
+            con.print(f"  cycle {e['cycle']:>5}  {e['kind']:<6} {e['text']}")
+        if len(events) > max_events:
+            con.print(f"  ... {len(events) - max_events} more events in summary.json")

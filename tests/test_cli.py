@@ -141,3 +141,18 @@ def test_simulate_runs_a_realtime_config_on_the_virtual_timeline(tmp_path: Path,
     assert rc == 0 and s["mode"] == "lockstep"
     tr = trace.load(tmp_path / "run" / trace.TRACES_FILE)
     assert np.isfinite(tr["u"]).all()  # every cycle ran
+
+
+def test_simulate_prints_faults_and_reactions(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A run with a fault prints what was injected, when it was detected and what the run did."""
+    from hil.config import CONFIGS
+
+    rc, out, err = _simulate(capsys, str(CONFIGS / "faults" / "encoder_glitch.toml"),
+                             "--out", str(tmp_path / "run"), "--rerun", "off")
+    assert rc == 0, err
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    f = s["faults"][0]
+    assert "faults" in out and "encoder_glitch" in out
+    assert f"{f['detected_cycle']} ({f['detection_latency_cycles']})" in out
+    stop = next(e for e in s["events"] if e["kind"] == "run" and e["text"].startswith("stop"))
+    assert f"cycle {stop['cycle']:>5}  run" in out

@@ -285,7 +285,8 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
     tmp = out / "summary.json.tmp"
     tmp.write_text(json.dumps(summary, indent=2, default=float) + "\n")
     tmp.replace(out / "summary.json")
-    if summary.get("complete"):
+    # A run stopped on a fault prints its table too: what it tracked up to the stop, and the faults.
+    if summary.get("max_pos_error_rad") is not None and summary.get("deadline") is not None:
         print_summary(summary, title=f"hil run: {summary['scheme']} on {summary['trajectory']} ({cfg.run.mode}, "
                                      f"{len(PROCESSES)} processes)", console=con)
     con.print(f"{why}; wall {summary['wall_s']:.1f} s; wrote {out}/summary.json, {trace.TRACES_FILE}, ctrl.log, "
