@@ -261,7 +261,60 @@ class BitrateFault(_Fault):
     data_bitrate: int | None = Field(None, gt=0, le=8_000_000)
 
 
-Fault = Annotated[BabbleFault | BitrateFault, Field(discriminator="kind")]
+class _FrameFault(_Fault):
+    """A fault on frames of the DBC (hil.faults.frames, docs/faults.md): the frames by name, or every frame
+    a sending node sends that frame faults act on, or those of the names that node sends; `probability`
+    is drawn for each frame of each cycle, from (seed, cycle, frame)."""
+
+    frames: list[Annotated[str, Field(min_length=1)]] = Field(default_factory=list, max_length=64)
+    node: str | None = Field(None, min_length=1, description="the sending node (its frames)")
+
+    @model_validator(mode="after")
+    def _a_target(self) -> _FrameFault:
+        if not self.frames and self.node is None:
+            raise ValueError("frames: give frame names, a sending node, or both")
+        return self
+
+
+class DropFault(_FrameFault):
+    """Frames lost: each drawn frame starts a burst of `burst` consecutive cycles of that frame lost."""
+
+    kind: Literal["drop"]
+    burst: int = Field(1, ge=1, le=10_000)
+
+
+class DelayFault(_FrameFault):
+    """Frames sent late: `delay_us` plus a uniform draw in [0, `jitter_us`]."""
+
+    kind: Literal["delay"]
+    delay_us: float = Field(ge=0.0, le=1_000_000.0)
+    jitter_us: float = Field(0.0, ge=0.0, le=1_000_000.0)
+
+
+class DuplicateFault(_FrameFault):
+    """Frames sent `copies` more times."""
+
+    kind: Literal["duplicate"]
+    copies: int = Field(1, ge=1, le=8)
+
+
+class ReorderFault(_FrameFault):
+    """A frame sent after the same frame of the next cycle (the two swapped)."""
+
+    kind: Literal["reorder"]
+
+
+class CorruptFault(_FrameFault):
+    """A faulty node's payload: `bits` bits flipped after its software sealed the frame ("payload", caught by
+    the receivers' CRC and range checks), or a CAN CRC error ("crc": never delivered, i.e. a drop)."""
+
+    kind: Literal["corrupt"]
+    layer: Literal["payload", "crc"] = "payload"
+    bits: int = Field(1, ge=1, le=64)
+
+
+FrameFault = DropFault | DelayFault | DuplicateFault | ReorderFault | CorruptFault
+Fault = Annotated[BabbleFault | BitrateFault | FrameFault, Field(discriminator="kind")]
 
 
 class RunConfig(_Strict):

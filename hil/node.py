@@ -174,6 +174,12 @@ class NodeBase:
             self.done = True
         return []
 
+    def on_invalid(self, name: str, now: float, lost: bool = False) -> list[Frame]:
+        """A frame this node takes came invalid (`lost` False: it failed the DBC's range checks or its
+        E2E CRC, so its payload, its cycle included, cannot be trusted) or, in lockstep, is missing for its
+        cycle (`lost`: its virtual deadline passed, hil.bus.frame_faults). The node treats it as missing."""
+        return []
+
     def periodic_heartbeat(self, k: int) -> list[Frame]:
         """Heartbeats every `hb_every` cycles, staggered by node id so they never pile up in one cycle."""
         return [self.heartbeat()] if (k + self.node_id) % self.hb_every == 0 else []

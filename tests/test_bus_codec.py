@@ -11,7 +11,7 @@ import can
 import cantools
 import pytest
 
-from hil.bus.codec import DEFAULT_DBC, Codec, FrameError
+from hil.bus.codec import CRC_SIGNAL, DEFAULT_DBC, Codec, FrameError, crc_ok
 
 
 @pytest.fixture(scope="module")
@@ -28,6 +28,8 @@ def _values(codec: Codec, name: str, rng: random.Random, pick: str) -> dict[str,
     frame = codec._frame(name)
     out: dict[str, float | int] = {}
     for key, lo, hi, is_int in frame.fields:
+        if key == CRC_SIGNAL:
+            continue  # computed by the codec
         if pick == "random":
             out[key] = rng.randint(int(lo), int(hi)) if is_int else _f32(rng.uniform(lo, hi))
         else:
@@ -63,6 +65,10 @@ def test_every_frame_round_trips(codec: Codec, pick: str) -> None:
             False,
         )
         got_name, got = codec.decode(msg)
+        crc = codec._frame(name).crc
+        if crc is not None:  # the E2E checksum, filled in on encode
+            stored = int.from_bytes(msg.data[crc[0]:crc[0] + 2], "little")
+            assert crc_ok(msg.data, crc) and got.pop(CRC_SIGNAL) == stored
         assert got_name == name and got == values
         for key, v in got.items():
             assert type(v) is type(values[key]), (name, key)
@@ -74,8 +80,11 @@ def test_fast_path_matches_cantools(codec: Codec) -> None:
     for name in codec.names():
         assert codec._frame(name).packer is not None, f"{name} fell back to cantools"
         values = _values(codec, name, rng, "random")
+        data = bytes(codec.encode(name, values).data)
+        if codec._frame(name).crc is not None:
+            values[CRC_SIGNAL] = codec.decode(codec.encode(name, values))[1][CRC_SIGNAL]
         ref = db.get_message_by_name(name).encode(values, strict=True)
-        assert bytes(codec.encode(name, values).data) == ref, name
+        assert data == ref, name
 
 
 def test_fd_flags_follow_dbc(codec: Codec) -> None:
@@ -122,6 +131,14 @@ def _raw(frame_id: int, data: bytes, extended: bool = False) -> can.Message:
     return can.Message(arbitration_id=frame_id, data=data, is_extended_id=extended, is_fd=len(data) > 8)
 
 
+def _sealed(frame_id: int, data: bytes) -> can.Message:
+    """A payload with a valid E2E checksum after it (and the padding), as a sender's software makes it."""
+    from binascii import crc_hqx
+
+    crc = crc_hqx(data, crc_hqx(frame_id.to_bytes(2, "little"), 0xFFFF))
+    return _raw(frame_id, data + crc.to_bytes(2, "little") + b"\0" * 2)
+
+
 @pytest.mark.parametrize(
     ("msg", "needle"),
     [
@@ -129,7 +146,8 @@ def _raw(frame_id: int, data: bytes, extended: bool = False) -> can.Message:
         (_raw(0x020, b"\0" * 8, extended=True), "0x020"),  # known id, but extended
         (_raw(0x020, b"\0" * 3), r"0x020 \(SYNC\): 3 bytes"),  # wrong length
         (_raw(0x041, struct.pack("<Hfffxx", 1, 100.0, 0, 0)), r"0x041 \(SETPOINT_J1\): q_d"),  # out of range
-        (_raw(0x101, struct.pack("<HHff", 1, 2, math.nan, 0)), r"0x101 \(JOINT_STATE_J1\): qd_est"),  # NaN
+        (_sealed(0x101, struct.pack("<HHff", 1, 2, math.nan, 0)), r"0x101 \(JOINT_STATE_J1\): qd_est"),  # NaN
+        (_raw(0x101, struct.pack("<HHffHxx", 1, 2, 0, 0, 0)), r"0x101 \(JOINT_STATE_J1\): CRC mismatch"),
         (_raw(0x70B, bytes([9, 0])), r"0x70B \(HEARTBEAT_JOINT_1\): state"),  # not in the value table
     ],
 )

@@ -55,9 +55,9 @@ def test_nodes_and_ids(db: cantools.database.can.Database) -> None:
     [
         ("RUN_CONTROL", 8, True, "ctrl", "SUPERVISOR"),
         ("SYNC", 4, True, "ctrl", "SUPERVISOR"),
-        ("TORQUE_CMD", 16, True, "ctrl", "DYNAMICS"),
+        ("TORQUE_CMD", 20, True, "ctrl", "DYNAMICS"),
         ("SETPOINT_J3", 16, True, "ctrl", "SUPERVISOR"),
-        ("JOINT_STATE_J6", 12, True, "ctrl", "JOINT_6"),
+        ("JOINT_STATE_J6", 16, True, "ctrl", "JOINT_6"),
         ("EMCY_JOINT_2", 8, True, "ctrl", "JOINT_2"),
         ("STATS_DYNAMICS", 48, True, "ctrl", "DYNAMICS"),
         ("HEARTBEAT_SUPERVISOR", 2, True, "ctrl", "SUPERVISOR"),

@@ -88,6 +88,11 @@ class Frame:
 
 
 JOINT_NODES = tuple(f"JOINT_{j}" for j in JOINTS)
+# End-to-end protection of the frames on the torque path (AUTOSAR E2E profile 5 style): their `cycle`
+# signal is the rolling counter, and a last signal `crc` is a CRC-16/CCITT (poly 0x1021, init 0xFFFF) over
+# the frame id (2 bytes, little endian) and every byte before it. The sending node's software computes it,
+# so a frame a faulty node corrupted arrives with a valid CAN CRC but fails this one (hil.bus.codec).
+CRC = Sig("crc", "u16", comment="CRC-16/CCITT over the frame id and the bytes before it (E2E)")
 CTRL_NODES = ("SUPERVISOR", "DYNAMICS", *JOINT_NODES)
 
 
@@ -181,13 +186,14 @@ def frames() -> list[Frame]:
         Frame(
             0x030,
             "TORQUE_CMD",
-            16,
+            20,
             "DYNAMICS",
             "ctrl",
             (
                 Sig("cycle", "u16", comment="low 16 bits of SYNC.cycle"),
                 Sig("t_done_us", "u16", "us", comment="completion time after SYNC"),
                 *(Sig(f"tau_code_{j}", "i16", "code", comment="feed-forward torque as DAC code") for j in JOINTS),
+                CRC,
             ),
             JOINT_NODES,
             cycle_ms=PERIOD_MS,
@@ -218,7 +224,7 @@ def frames() -> list[Frame]:
             Frame(
                 0x100 + j,
                 f"JOINT_STATE_J{j}",
-                12,
+                16,
                 f"JOINT_{j}",
                 "ctrl",
                 (
@@ -226,6 +232,7 @@ def frames() -> list[Frame]:
                     Sig("enc_count", "u16", "count"),
                     Sig("qd_est", "f32", "rad/s", -100.0, 100.0),
                     Sig("u", "f32", "rad/s^2", -1e5, 1e5, comment="servo acceleration command"),
+                    CRC,
                 ),
                 ("SUPERVISOR", "DYNAMICS"),
                 cycle_ms=PERIOD_MS,

@@ -5,12 +5,19 @@ frame's signals are byte-aligned little-endian integers or float32 with identity
 tools/make_dbc.py generates), encode/decode use one precompiled ``struct.Struct`` per frame (about 2 us and
 1 us per call here, most of it building the can.Message and the dict); any other layout goes through
 cantools with ``strict=False`` after our own range check.
+
+A last signal named ``crc`` (16 bits, byte-aligned; tools/make_dbc.py puts one on the torque path's frames)
+is the frame's end-to-end checksum: a CRC-16/CCITT (poly 0x1021, init 0xFFFF, `binascii.crc_hqx`, in C)
+over the frame id (2 bytes, little endian) and every payload byte before it. ``pack``/``encode`` compute it
+(whatever the frame holds there), ``unpack``/``decode`` check it and raise FrameError on a mismatch, like a
+range check: a faulty sender's corrupted payload arrives with a valid CAN CRC and is caught here.
 """
 
 from __future__ import annotations
 
 import math
 import struct
+from binascii import crc_hqx
 from collections import namedtuple
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -36,6 +43,7 @@ _INT_CODES = {
     (64, True): "q",
 }
 _FLOAT_CODES = {32: "f", 64: "d"}
+CRC_SIGNAL = "crc"
 
 
 class FrameError(ValueError):
@@ -74,6 +82,29 @@ class _Frame:
     int_idx: tuple[int, ...]
     range_idx: tuple[tuple[int, float, float], ...]
     decode_idx: tuple[tuple[int, float, float], ...]
+    crc: tuple[int, int] | None = None  # (byte offset of the `crc` signal, CRC of the frame id) or None
+
+
+def _crc_of(msg: DbcMessage) -> tuple[int, int] | None:
+    """Where the frame's E2E checksum sits and its start value (the CRC of the frame id), if it has one."""
+    sig = next((s for s in msg.signals if s.name == CRC_SIGNAL), None)
+    if sig is None:
+        return None
+    if sig.length != 16 or sig.start % 8 or sig.byte_order != "little_endian" or sig.is_signed or sig.is_float:
+        raise FrameError(f"{msg.name}.{CRC_SIGNAL}: an E2E checksum is an unsigned, byte-aligned 16-bit signal")
+    if any(s.start > sig.start for s in msg.signals):
+        raise FrameError(f"{msg.name}.{CRC_SIGNAL}: the checksum must be the frame's last signal")
+    return sig.start // 8, crc_hqx(msg.frame_id.to_bytes(2, "little"), 0xFFFF)
+
+
+def _seal(data: bytes, crc: tuple[int, int]) -> bytes:
+    off, seed = crc
+    return data[:off] + crc_hqx(data[:off], seed).to_bytes(2, "little") + data[off + 2:]
+
+
+def crc_ok(data: bytes | bytearray, crc: tuple[int, int]) -> bool:
+    off, seed = crc
+    return crc_hqx(data[:off], seed) == int.from_bytes(data[off:off + 2], "little")
 
 
 def _struct_for(msg: DbcMessage) -> struct.Struct | None:
@@ -159,7 +190,9 @@ class Codec:
                 tuple(f.name for f in fields),
                 msg.cycle_time,
             )
-            cls = namedtuple(msg.name, info.signals)  # type: ignore[misc]
+            crc = _crc_of(msg)
+            # The checksum is filled in by pack: a node builds the frame without it.
+            cls = namedtuple(msg.name, info.signals, defaults=(0,) if crc else None)  # type: ignore[misc]
             # Class attributes in capitals, so that no DBC signal name can shadow them.
             cls.NAME, cls.ID, cls.BUS = msg.name, msg.frame_id, info.bus
             pos = {f.name: i for i, f in enumerate(fields)}
@@ -168,6 +201,7 @@ class Codec:
                 tuple(i for i, f in enumerate(fields) if f.is_int),
                 tuple((i, f.lo, f.hi) for i, f in enumerate(fields)),
                 tuple((pos[f.name], f.lo, f.hi) for f in checks),
+                crc,
             )
             self._by_name[msg.name] = frame
             self._by_id[msg.frame_id] = frame
@@ -203,6 +237,8 @@ class Codec:
 
     def encode(self, name: str, signals: Mapping[str, float | int]) -> can.Message:
         frame = self._frame(name)
+        if frame.crc is not None and CRC_SIGNAL not in signals:
+            signals = {**signals, CRC_SIGNAL: 0}
         if signals.keys() != frame.keys:
             missing = sorted(frame.keys - signals.keys())
             extra = sorted(set(signals) - frame.keys)
@@ -223,6 +259,8 @@ class Codec:
         else:
             by_name = dict(zip(frame.info.signals, values, strict=True))
             data = frame.dbc.encode(by_name, scaling=True, padding=False, strict=False)
+        if frame.crc is not None:
+            data = _seal(data, frame.crc)
         info = frame.info
         return can.Message(
             arbitration_id=info.frame_id,
@@ -240,6 +278,8 @@ class Codec:
         info, data = frame.info, msg.data
         if len(data) != info.length:
             raise FrameError(f"frame id 0x{info.frame_id:03X} ({info.name}): {len(data)} bytes, DBC says {info.length}")
+        if frame.crc is not None and not crc_ok(data, frame.crc):
+            raise FrameError(f"frame id 0x{info.frame_id:03X} ({info.name}): CRC mismatch (a corrupted payload)")
         if frame.packer is not None:
             values = dict(zip(info.signals, frame.packer.unpack(data), strict=True))
         else:
@@ -286,9 +326,11 @@ class Codec:
                         continue
                 raise FrameError(f"{frame.info.name}.{frame.fields[i].name} = {v!r} outside [{lo:g}, {hi:g}]")
         if frame.packer is not None:
-            return frame.packer.pack(*vals)
-        by_name = dict(zip(frame.info.signals, vals, strict=True))
-        return frame.dbc.encode(by_name, scaling=True, padding=False, strict=False)
+            data = frame.packer.pack(*vals)
+        else:
+            by_name = dict(zip(frame.info.signals, vals, strict=True))
+            data = frame.dbc.encode(by_name, scaling=True, padding=False, strict=False)
+        return data if frame.crc is None else _seal(data, frame.crc)
 
     def message(self, f: tuple) -> can.Message:
         """`pack` as a python-can Message with the DBC's id and FD flags."""
@@ -306,6 +348,8 @@ class Codec:
         info = frame.info
         if len(data) != info.length:
             raise FrameError(f"frame id 0x{info.frame_id:03X} ({info.name}): {len(data)} bytes, DBC says {info.length}")
+        if frame.crc is not None and not crc_ok(data, frame.crc):
+            raise FrameError(f"frame id 0x{info.frame_id:03X} ({info.name}): CRC mismatch (a corrupted payload)")
         if frame.packer is not None:
             vals = frame.packer.unpack(data)
         else:
@@ -318,6 +362,11 @@ class Codec:
                     f"frame id 0x{info.frame_id:03X} ({info.name}): {info.signals[i]} = {v!r} outside [{lo:g}, {hi:g}]"
                 )
         return frame.cls._make(vals)
+
+    def crc_of(self, frame_id: int) -> tuple[int, int] | None:
+        """Where a frame's E2E checksum sits and its start value, for a receive loop that unpacks by
+        itself (`decoder`): it must check `crc_ok(data, crc)` as `unpack` does."""
+        return self._by_id[frame_id].crc
 
     def decoder(self, frame_id: int) -> tuple[type, struct.Struct | None, int, tuple[tuple[int, float, float], ...]]:
         """What a receive loop needs to unpack one id without lookups: (class, struct, length, checks)."""

@@ -21,7 +21,7 @@ bus pushes the torques past the deadline as it would on a real bus.
 from __future__ import annotations
 
 import heapq
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from hil.bus.codec import Codec
@@ -94,6 +94,10 @@ class SlowBus(_Seeded):
     data_bitrate: float
 
 
+def _on_time(name: str, k: int) -> float:
+    return 0.0
+
+
 @dataclass(frozen=True)
 class Timeline:
     """One control-bus cycle on the CAN timing model; `torque_done_us(k, compute)` is its answer."""
@@ -107,6 +111,8 @@ class Timeline:
     hb_ids: dict[str, int] = field(default_factory=dict)  # node name -> node id, for the heartbeats
     babble: tuple[Babble, ...] = ()
     slow: tuple[SlowBus, ...] = ()
+    # A `delay` frame fault: (frame name, cycle) -> µs the sender queues that frame late (hil.bus.frame_faults).
+    frame_delay: Callable[[str, int], float] | None = None
 
     @classmethod
     def from_config(cls, codec: Codec, ctrl: BusSettings, n_joints: int, joint_compute_us: float,
@@ -148,11 +154,12 @@ class Timeline:
                 ready = 0.0 if node == "supervisor" else sync_end
                 reqs.append(self._request(f"HEARTBEAT_{node.upper()}", ready, rates))
         first_state = len(reqs)
-        reqs += [self._request(f"JOINT_STATE_J{j}", sync_end + self.joint_compute_us, rates)
-                 for j in range(1, self.n_joints + 1)]
+        late = self.frame_delay or _on_time
+        reqs += [self._request(name, sync_end + self.joint_compute_us + late(name, k), rates)
+                 for name in (f"JOINT_STATE_J{j}" for j in range(1, self.n_joints + 1))]
         done = arbitrate(reqs)
         states_in = max(done[first_state:first_state + self.n_joints])
-        reqs.append(self._request("TORQUE_CMD", states_in + dynamics_compute_us, rates))
+        reqs.append(self._request("TORQUE_CMD", states_in + dynamics_compute_us + late("TORQUE_CMD", k), rates))
         return reqs, arbitrate(reqs)
 
     def torque_done_us(self, k: int, dynamics_compute_us: float) -> float:

@@ -23,6 +23,12 @@ from hil.config import RunConfig
 from hil.control.laws import parse_scheme
 from hil.node import Frame, NodeBase, unwrap16
 
+EMCY_BAD_FRAME = 3
+# What the `state_rx` trace marks for a cycle and joint: its JOINT_STATE missing (lockstep's virtual deadline:
+# computed with the stale state), invalid (E2E CRC or range check: the same), or a second one or one of an
+# older cycle (the `cycle` counter check: discarded).
+RX_LOST, RX_INVALID, RX_STALE = 1, 2, 4
+
 
 class Dynamics(NodeBase):
     def __init__(self, cfg: RunConfig, arm: ArmModel, n_cycles: int, timeline: Timeline, codec: Codec) -> None:
@@ -49,7 +55,7 @@ class Dynamics(NodeBase):
         self.mailbox = frozenset({"SYNC"})
         self._Torque = codec.frame("TORQUE_CMD")
         # Built positionally from the codes, so the layout is checked once here.
-        want = ("cycle", "t_done_us", *(f"tau_code_{j}" for j in range(1, n + 1)))
+        want = ("cycle", "t_done_us", *(f"tau_code_{j}" for j in range(1, n + 1)), "crc")
         if self._Torque._fields != want:
             raise ValueError(f"TORQUE_CMD in the DBC has signals {self._Torque._fields}, expected {want}")
         self.cpr_list = [int(c) for c in arm.encoder_counts]
@@ -64,6 +70,7 @@ class Dynamics(NodeBase):
         self.have = [False] * n  # which joint states of `cycle` are in
         self.n_have = 0
         self.cycle = -1
+        self.computed = -1  # the last cycle whose torques went out
         self.sync_cycle = -1
         self.sync_time = 0.0
         self.cpr = arm.encoder_counts
@@ -75,6 +82,7 @@ class Dynamics(NodeBase):
             "tau_coriolis": np.full((n_cycles, n), np.nan),
             "tau_gravity": np.full((n_cycles, n), np.nan),
             "t_done_us": np.full(n_cycles, np.nan),
+            "state_rx": np.zeros((n_cycles, n), dtype=np.int8),
         }
 
     def on_state(self, f: Frame, now: float) -> list[Frame]:
@@ -82,24 +90,59 @@ class Dynamics(NodeBase):
             return []
         j = self.index[f.NAME]
         k = unwrap16(f.cycle, max(self.sync_cycle, 0))
+        if k <= self.computed or (k == self.cycle and self.have[j]):
+            # The counter check: a second state of this cycle, or one of a cycle already computed.
+            self.timing.late_frames += 1
+            if 0 <= k < self.n_cycles:
+                self.tr["state_rx"][k, j] |= RX_STALE
+            return []
+        if not self._begin(k):
+            return []
+        self.q[j] = encoder_angle(float(f.enc_count), self.cpr_list[j])
+        self.qd[j] = f.qd_est
+        self.u[j] = f.u
+        return self._take(j, k, now)
+
+    def _begin(self, k: int) -> bool:
+        """Collect cycle k's states (False for an older cycle's)."""
         if k != self.cycle:
             if self.n_have and k > self.cycle:
                 self.timing.lost_frames += self.n - self.n_have  # an incomplete cycle
             if k < self.cycle:
                 self.timing.late_frames += 1
-                return []
+                return False
             self.cycle = k
             self._clear()
-        self.q[j] = encoder_angle(float(f.enc_count), self.cpr_list[j])
-        self.qd[j] = f.qd_est
-        self.u[j] = f.u
+        return True
+
+    def _take(self, j: int, k: int, now: float) -> list[Frame]:
         if not self.have[j]:
             self.have[j] = True
             self.n_have += 1
         if self.n_have == self.n:
             self._clear()
+            self.computed = k
             return self._compute(k, now)
         return []
+
+    def on_invalid(self, name: str, now: float, lost: bool = False) -> list[Frame]:
+        """A joint state missing or invalid: that joint's last good state stands in for it (stale), and
+        the torques go out once the others are in; an invalid one is reported (EMCY, the joint)."""
+        j = self.index.get(name)
+        if j is None or not self.scheme.uses_dynamics or self.state != "RUN":
+            return []
+        # Its cycle is the one being collected, or the next one (the payload cannot be trusted).
+        k = self.cycle if self.n_have else self.cycle + 1
+        if not self._begin(k) or self.have[j]:
+            return []
+        if 0 <= k < self.n_cycles:
+            self.tr["state_rx"][k, j] |= RX_LOST if lost else RX_INVALID
+        out: list[Frame] = []
+        if lost:
+            self.timing.lost_frames += 1
+        else:
+            out.append(self.emcy(EMCY_BAD_FRAME, k, j + 1, self.codec.frame_id(name) & 0xFF))
+        return out + self._take(j, k, now)
 
     def _clear(self) -> None:
         self.have = [False] * self.n
@@ -136,7 +179,7 @@ class Dynamics(NodeBase):
                 c = max(0.0, c + self.rng.normal(0.0, self.jitter_us))
             t_done = self.timeline.torque_done_us(k, c)
         self.timing.record(k, (now - self.sync_time) * 1e6 if self.realtime else 0.0, exec_us)
-        out: list[Frame] = [self._Torque._make((k & 0xFFFF, int(min(round(t_done), 65535)), *codes))]
+        out: list[Frame] = [self._Torque._make((k & 0xFFFF, int(min(round(t_done), 65535)), *codes, 0))]
         if 0 <= k < self.n_cycles:
             self._record(k, t_done)
         return out

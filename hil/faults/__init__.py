@@ -4,6 +4,8 @@ One module per family of kinds, each saying where its faults act and what detect
 
 * `hil.faults.timing`: `babble` and `bitrate`, on the control bus's CAN timing model
   (`hil.bus.timeline`), lockstep's virtual timeline.
+* `hil.faults.frames`: `drop`, `delay`, `duplicate`, `reorder`, `corrupt`, on the torque path's frames
+  where they are sent and received (`hil.bus.frame_faults`).
 
 Every fault's window is in cycles (`at_s` / `duration_s` are converted with the period), so a
 lockstep run is a pure function of (config, seed), the stack equals `hil simulate`, and the record
@@ -23,10 +25,10 @@ import numpy as np
 from hil.bus.codec import Codec, FrameError
 from hil.config import RunConfig
 from hil.errors import ConfigError
-from hil.faults import timing
+from hil.faults import frames, timing
 
 # kind -> the module that checks and records it.
-FAMILIES: dict[str, ModuleType] = {kind: mod for mod in (timing,) for kind in mod.KINDS}
+FAMILIES: dict[str, ModuleType] = {kind: mod for mod in (timing, frames) for kind in mod.KINDS}
 
 
 def check_frame_name(key: str, name: str, codec: Codec) -> None:
@@ -67,7 +69,8 @@ def fault_record(cfg: RunConfig, arrays: dict[str, np.ndarray]) -> list[dict]:
                      "detected_cycle": None, "detection_latency_cycles": None, "detected_by": None}
         FAMILIES[f.kind].record(f, cfg, arrays, rec)
         if rec["detected_cycle"] is not None:
-            rec["detection_latency_cycles"] = rec["detected_cycle"] - first
+            # From the first cycle the fault acted in (a family says when that was after the window's start).
+            rec["detection_latency_cycles"] = rec["detected_cycle"] - (rec.get("injected_cycle") or first)
         # The reactions: joint controllers latched in their safe state (watchdog), and the run's end.
         rec["safe_state_cycle"] = {jn: c for jn, c in safe_at.items() if c >= first} or None
         rec["stopped_at_cycle"] = ran - 1 if ran < n and ran - 1 >= first else None

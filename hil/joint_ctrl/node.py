@@ -21,7 +21,10 @@ from hil.config import RunConfig
 from hil.control.laws import commanded_acceleration, parse_scheme
 from hil.node import NEVER, Frame, NodeBase, unwrap16
 
-EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE = 0, 1, 2
+EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE, EMCY_BAD_FRAME = 0, 1, 2, 3
+# What the `torque_rx` trace marks for a cycle: its TORQUE_CMD missing (lockstep's virtual deadline), invalid
+# (E2E CRC or range check), or a second one or one from an older cycle (the `cycle` counter check).
+RX_LOST, RX_INVALID, RX_STALE = 1, 2, 4
 MAILBOX_RETRY_S = 0.0002
 
 
@@ -58,6 +61,7 @@ class JointCtrl(NodeBase):
         self.mailbox = frozenset({"SETPOINT" + sfx, *(("ENCODER" + sfx,) if self.realtime else ())})
         self.polls_on = frozenset({"SYNC"})  # what waits there is needed at SYNC only
         self._State, self._Dac = codec.frame("JOINT_STATE" + sfx), codec.frame("DAC" + sfx)
+        self.torque_id = codec.frame_id("TORQUE_CMD")
         self.code_field = f"tau_code_{joint}"
         # Setpoints arrive a cycle ahead: keep a small ring indexed by cycle (Python floats: no
         # numpy scalars on the 2 ms path).
@@ -91,6 +95,7 @@ class JointCtrl(NodeBase):
             "code": np.full(n, np.nan),
             "miss": np.zeros(n, dtype=np.int8),
             "safe": np.zeros(n, dtype=np.int8),
+            "torque_rx": np.zeros(n, dtype=np.int8),
         }
 
     # -- frames -------------------------------------------------------------
@@ -119,7 +124,24 @@ class JointCtrl(NodeBase):
         return out + self._on_sync(k, now)
 
     def on_torque(self, f: Frame, now: float) -> list[Frame]:
-        out = self._on_torque(f, now)
+        return self._after_torque(self._on_torque(f, now))
+
+    def on_invalid(self, name: str, now: float, lost: bool = False) -> list[Frame]:
+        """A TORQUE_CMD missing or invalid: the cycle's torque will not come, so the miss policy now (in
+        lockstep this is its deadline passing; in realtime there is no point waiting for it)."""
+        if name != "TORQUE_CMD" or self.safe or not self.waiting:
+            return []
+        k = self.cycle
+        if 0 <= k < self.n_cycles:
+            self.tr["torque_rx"][k] |= RX_LOST if lost else RX_INVALID
+        if lost:
+            self.timing.lost_frames += 1
+            out = []
+        else:  # said at once: a corrupted frame is a faulty node, not a late one
+            out = [self.emcy(EMCY_BAD_FRAME, k, self.j + 1, self.torque_id & 0xFF)]
+        return self._after_torque(out + self._apply_miss(k))
+
+    def _after_torque(self, out: list[Frame]) -> list[Frame]:
         if self.deferred_sync is not None and not self.waiting:
             k, t = self.deferred_sync
             self.deferred_sync = None
@@ -213,6 +235,8 @@ class JointCtrl(NodeBase):
             return []  # latched in its safe state: the coprocessor's torques are not used any more
         if not self.waiting or k != self.cycle:
             self.timing.late_frames += 1  # after its deadline was handled, or for another cycle
+            if 0 <= k < self.n_cycles:
+                self.tr["torque_rx"][k] |= RX_STALE
             return []
         # Lockstep judges on the virtual timeline the dynamics node computed;
         # realtime on this controller's own clock.

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from hil.arm.model import ArmModel, load_arm
 from hil.bus.codec import Codec, default_codec
 from hil.bus.timeline import Timeline
@@ -67,8 +69,12 @@ def make_timeline(cfg: RunConfig, n: int, codec: Codec, n_cycles: int) -> Timeli
 
     on_ctrl = ["supervisor", "dynamics", *(f"joint_{j}" for j in range(1, n + 1))]
     babble, slow = timeline_faults(cfg, codec, n_cycles)
-    return Timeline.from_config(codec, cfg.bus.ctrl, n, cfg.timing.joint_compute_us, cfg.run.period_s,
-                                cfg.timing.heartbeat_cycles, {r: NODE_IDS[r] for r in on_ctrl}, babble, slow)
+    tl = Timeline.from_config(codec, cfg.bus.ctrl, n, cfg.timing.joint_compute_us, cfg.run.period_s,
+                              cfg.timing.heartbeat_cycles, {r: NODE_IDS[r] for r in on_ctrl}, babble, slow)
+    from hil.faults.frames import timeline_delay
+
+    delay = timeline_delay(cfg, codec, n_cycles, n)
+    return tl if delay is None else dataclasses.replace(tl, frame_delay=delay)
 
 
 def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec: Codec | None = None) -> NodeBase:

@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections import deque
 
 from hil.bus.codec import Codec, FrameError
+from hil.bus.frame_faults import FrameFaults
 from hil.bus.load import BusLoad
 from hil.bus.settings import BusSettings
 from hil.node import Frame, Handler, NodeBase
@@ -18,7 +19,7 @@ from hil.supervisor.node import Supervisor
 
 class LocalEngine:
     def __init__(self, supervisor: Supervisor, nodes: list[NodeBase], codec: Codec | None,
-                 period_s: float, buses: dict[str, BusSettings]) -> None:
+                 period_s: float, buses: dict[str, BusSettings], faults: FrameFaults | None = None) -> None:
         self.sup = supervisor
         self.nodes = [supervisor, *nodes]
         self.codec = codec
@@ -30,6 +31,7 @@ class LocalEngine:
         self.load = {b: BusLoad(s.bitrate, s.data_bitrate, period_s) for b, s in buses.items()} if codec else {}
         self.frames = 0
         self.unsendable = 0
+        self.faults = faults  # frame faults (hil.bus.frame_faults), None without
 
     def _send(self, q: deque, sender: NodeBase, frames: list[Frame]) -> None:
         for f in frames:
@@ -77,6 +79,11 @@ class LocalEngine:
                     self.unsendable += 1
                     continue
                 info = codec.info(name)
+                if self.faults is not None and f.ID in self.faults.ids:
+                    self._faulty(q, sender, f, data)
+                    if one:
+                        return
+                    continue
                 self.load[info.bus].add_frame(len(data), info.is_fd, info.bitrate_switch)
                 f = codec.unpack(f.ID, data)
             now = max(self.sup.cycle, 0) * self.period
@@ -85,3 +92,14 @@ class LocalEngine:
                     self._send(q, node, handler(f, now))
             if one:
                 return
+
+    def _faulty(self, q: deque, sender: NodeBase, f: Frame, data: bytes) -> None:
+        """A frame a frame fault acts on: delivered (or not) as the stack's buses and shells would."""
+        assert self.codec is not None and self.faults is not None
+        info = self.codec.info(f.NAME)
+        load = self.load[info.bus]
+        receivers = [(node, h) for node, h in self.route.get(f.NAME, ()) if node is not sender]
+        now = max(self.sup.cycle, 0) * self.period
+        for node, frames in self.faults.engine_drain(
+                self.codec, f, data, receivers, now, lambda n: load.add_frame(n, info.is_fd, info.bitrate_switch)):
+            self._send(q, node, frames)

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hil.bus import frame_faults
 from hil.bus.codec import default_codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
@@ -58,7 +59,8 @@ def simulate(cfg: RunConfig) -> Trace:
     sup = nodes["supervisor"]
     assert isinstance(sup, Supervisor)
     buses = {"ctrl": cfg.bus.ctrl, "wiring": cfg.bus.wiring}
-    eng = LocalEngine(sup, [nodes[r] for r in names[1:]], codec, cfg.run.period_s, buses)
+    faults = frame_faults.for_run(cfg, codec, traj.n_steps, arm.n) if codec is not None else None
+    eng = LocalEngine(sup, [nodes[r] for r in names[1:]], codec, cfg.run.period_s, buses, faults)
     eng.run()
     arrays = trace.merge([nodes[r].traces() for r in names])
     load = {b: {"mean": ld.mean, "p99": ld.p99, "max": ld.max, "bitrate": buses[b].bitrate,

@@ -35,7 +35,7 @@ from pathlib import Path
 import can
 import numpy as np
 
-from hil.bus import fastpath
+from hil.bus import fastpath, frame_faults
 from hil.bus.codec import Codec, FrameError, default_codec
 from hil.bus.open import open_bus
 from hil.bus.udp_loopback import ACCEPT_NONE, accept_ids
@@ -102,6 +102,10 @@ class Shell:
         self.n_wakes = 0
         self.in_run = False
         self.cpu_run = 0.0  # CPU seconds while the node was in RUN
+        # Frame faults (hil.bus.frame_faults): None without, so the 2 ms path pays one test for them.
+        self.faults = frame_faults.for_run(cfg, self.codec, self.node.n_cycles, sum(
+            1 for n in self.codec.names() if n.startswith("JOINT_STATE_J")))
+        self.absent = self.faults.absent if self.faults is not None and not self.realtime else None
 
     # -- buses ------------------------------------------------------------------------------
     def open(self) -> None:
@@ -167,7 +171,7 @@ class Shell:
         return r
 
     def send(self, frames: list[Frame]) -> None:
-        codec, tx = self.codec, self.tx
+        codec, tx, faults = self.codec, self.tx, self.faults
         for f in frames:
             try:
                 data = codec.pack(f)
@@ -179,6 +183,9 @@ class Shell:
                     print(f"hil node {self.role}: not sent: {exc}", file=sys.stderr)
                 continue
             can_id, fd, brs, writers = tx.get(type(f)) or self._route(type(f))
+            if faults is not None and can_id in faults.ids:
+                faults.send(f, can_id, data, fd, brs, writers, self.realtime, time.monotonic())
+                continue
             for w in writers:
                 w(can_id, data, fd, brs)
 
@@ -192,8 +199,12 @@ class Shell:
         try:
             f = self.codec.unpack(can_id, data)
         except FrameError:
+            # A range check or the E2E CRC failed: the node treats the frame as missing.
             self.bad_frames += 1
             self.node.timing.bad_frames += 1
+            out = self.node.on_invalid(self.codec.name_of(can_id), now)
+            if out:
+                self.send(out)
             return
         # When the frame reached this node's socket, on the monotonic clock: the kernel's receive
         # timestamp (like a CAN controller's hardware timestamp), so deadlines are judged on
@@ -206,7 +217,10 @@ class Shell:
             self.n_wakes += 1
         node = self.node
         node.handled_at = now
-        out = handler(f, arrival)
+        if self.absent is not None and self.absent(can_id, f):
+            out = node.on_invalid(f.NAME, arrival, True)  # lockstep: lost for its cycle (a null message)
+        else:
+            out = handler(f, arrival)
         if node.send_delay_s > 0.0:
             delay, node.send_delay_s = node.send_delay_s, 0.0
             if out and self.realtime:
@@ -243,6 +257,8 @@ class Shell:
             due = node.next_timer()
             if self.pending:
                 due = min(due, self.pending[0][0])
+            if self.faults is not None:
+                due = min(due, self.faults.due)  # realtime: frames a delay fault holds
             now = time.monotonic()
             wait = due - now - node.spin_s
             if wait > 0.0:
@@ -259,6 +275,8 @@ class Shell:
                 now = time.monotonic()
             if self.pending:
                 self._flush_pending(now)
+            if self.faults is not None and self.faults.due <= now:
+                self.faults.flush(now)
             if node.next_timer() <= now:
                 if self.mailboxes:
                     self._poll_mailboxes()
@@ -344,6 +362,8 @@ class Shell:
         ru = resource.getrusage(resource.RUSAGE_SELF)
         stats["cpu_s"] = {"user": ru.ru_utime, "system": ru.ru_stime}
         stats["cpu_run_s"] = self.cpu_run + _cpu() if self.in_run else self.cpu_run
+        if self.faults is not None:  # what this node's shell did to the frames it sent
+            stats["frame_faults"] = dict(self.faults.done)
         stats.update(self.node.report())
         tmp = d / f"{self.role}.json.tmp"
         tmp.write_text(json.dumps(stats, indent=1, default=float))

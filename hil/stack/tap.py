@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.bus.codec import default_codec
+from hil.bus import frame_faults
+from hil.bus.codec import Codec, FrameError, default_codec
+from hil.bus.frame_faults import FrameFaults
 from hil.bus.load import BusLoad
 from hil.bus.log import flush_log, open_log_writer
 from hil.bus.open import open_bus
@@ -60,6 +62,7 @@ class BusTap:
         self.after_stop = frozenset(codec.frame_id(n) for n in codec.names()
                                     if n == "RUN_CONTROL" or n.startswith(("STATS_", "HEARTBEAT_", "EMCY_")))
         self.stopped = dict.fromkeys(BUSES, False)
+        self.faults = _lockstep_frame_faults(cfg, codec)
         self.frames = dict.fromkeys(BUSES, 0)
         self.opened = dict.fromkeys(BUSES, False)
         self.cpu_at_start: float | None = None
@@ -97,6 +100,8 @@ class BusTap:
         n = 0
         while (most is None or n < most) and (msg := bus.recv(0.0)) is not None:
             n += 1
+            if self.faults is not None and self._absent(msg):
+                continue  # lockstep: a lost frame's null message is no frame on the bus
             self.frames[b] += 1
             writer(msg)
             fid = msg.arbitration_id
@@ -123,6 +128,16 @@ class BusTap:
             load.add(msg)
         return n
 
+    def _absent(self, msg: object) -> bool:
+        fid = msg.arbitration_id  # type: ignore[attr-defined]
+        if self.faults is None or fid not in self.faults.ids:
+            return False
+        try:
+            f = self.codec.unpack(fid, msg.data)  # type: ignore[attr-defined]
+        except FrameError:
+            return False  # a corrupted payload was on the wire
+        return self.faults.absent(fid, f)
+
     def close(self) -> None:
         summary = {}
         for b, bus in self.buses.items():
@@ -146,6 +161,15 @@ class BusTap:
         d.mkdir(parents=True, exist_ok=True)
         (d / f"{TAP_FILE}.tmp").write_text(json.dumps(record, indent=1, default=float))
         (d / f"{TAP_FILE}.tmp").replace(d / TAP_FILE)
+
+
+def _lockstep_frame_faults(cfg: RunConfig, codec: Codec) -> FrameFaults | None:
+    if cfg.run.mode != "lockstep" or not any(f.kind in frame_faults.KINDS for f in cfg.faults):
+        return None
+    from hil.sim.build import load_run
+
+    eff, arm, traj = load_run(cfg)
+    return frame_faults.for_run(eff, codec, traj.n_steps, arm.n)
 
 
 def _cpu() -> float:

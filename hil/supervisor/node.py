@@ -28,7 +28,8 @@ SETPOINT_PHASE = 0.6  # realtime: setpoints go out at 60 % of the period, after 
 START_DELAY_S = 0.02  # realtime: cycle 0 starts this long after START, once every node has it
 STATS_WAIT_S = 2.0  # after the run: how long to wait for every node's STATS before SHUTDOWN
 STATS_POLL_S = 0.005
-EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state"}
+EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state",
+             3: "bad frame (E2E CRC or range check failed)"}
 EMCY_SAFE_STATE = 2
 MAX_EVENTS = 10_000
 
@@ -246,6 +247,21 @@ class Supervisor(NodeBase):
         if unwrap16(f.cycle, max(self.cycle, 0)) != self.cycle:
             return []
         self.seen[self.n if j is None else j] = True
+        return self._barrier(now)
+
+    def on_invalid(self, name: str, now: float, lost: bool = False) -> list[Frame]:
+        """Lockstep: a joint state or the torques of this cycle missing or invalid still close their part of
+        the cycle's barrier (its payload, and so its following error, is not used)."""
+        if self.realtime or self.state != "RUN" or self.finished:
+            return []
+        j = self.state_names.get(name)
+        if j is None and not (name == "TORQUE_CMD" and self.uses_dynamics):
+            return []
+        self.seen[self.n if j is None else j] = True
+        return self._barrier(now)
+
+    def _barrier(self, now: float) -> list[Frame]:
+        """Lockstep: once the cycle's traffic is complete, the next cycle (or the stop)."""
         if not self.seen.all():
             return []
         self.timing.record(self.cycle, 0.0, 0.0)
