@@ -280,3 +280,73 @@ def test_hil_run_refuses_an_unknown_frame_name(stack_runner, tmp_path: Path) -> 
     lines = done.stderr.strip().splitlines()
     assert done.returncode == 2 and len(lines) == 1 and "faults.0.frames" in lines[0] and "TORQUE_CMND" in lines[0]
     assert not (tmp_path / "never").exists()
+
+
+# -- realtime: the sender's shell, on the wall clock ------------------------------------------------------------
+
+def test_the_realtime_sender_drops_delays_duplicates_reorders_and_corrupts() -> None:
+    """`FrameFaults.send` as a realtime shell calls it, with a writer that records what reaches the bus."""
+    from hil.bus.frame_faults import FrameFaults
+
+    faults = [
+        {"kind": "drop", "frames": ["TORQUE_CMD"], "at_cycle": 1, "cycles": 1},
+        {"kind": "delay", "frames": ["TORQUE_CMD"], "at_cycle": 2, "cycles": 1, "delay_us": 400.0},
+        {"kind": "duplicate", "frames": ["TORQUE_CMD"], "at_cycle": 3, "cycles": 1, "copies": 2},
+        {"kind": "reorder", "frames": ["TORQUE_CMD"], "at_cycle": 4, "cycles": 1},
+        {"kind": "corrupt", "frames": ["TORQUE_CMD"], "at_cycle": 6, "cycles": 1, "bits": 3},
+    ]
+    ff = FrameFaults(FramePlan(_config(faults, **{"run.mode": "realtime"}), CODEC, N))
+    wire: list[tuple[float, bytes]] = []
+    clock = [0.0]
+
+    def write(can_id: int, data: bytes, fd: bool, brs: bool) -> None:
+        wire.append((clock[0], data))
+
+    Torque = CODEC.frame("TORQUE_CMD")
+    for k in range(8):
+        clock[0] = k * 0.002
+        f = Torque(cycle=k, t_done_us=500, tau_code_1=k, tau_code_2=0, tau_code_3=0, tau_code_4=0,
+                   tau_code_5=0, tau_code_6=0)
+        ff.send(f, f.ID, CODEC.pack(f), True, True, [write], realtime=True, now=clock[0])
+        if ff.due <= clock[0] + 0.001:  # the shell's loop: the held frame when its time has come
+            clock[0] = ff.due
+            ff.flush(clock[0])
+    got = []
+    for t, data in wire:
+        try:
+            got.append((round(t * 1e6), CODEC.unpack(0x030, data).cycle))
+        except FrameError:
+            got.append((round(t * 1e6), "bad"))
+    assert got == [(0, 0), (4400, 2), (6000, 3), (6000, 3), (6000, 3), (10000, 5), (10000, 4), (12000, "bad"),
+                   (14000, 7)]  # 1 dropped; 2 400 us late; 3 thrice; 4 behind 5; 6 corrupted
+    assert ff.done == {"dropped": 1, "delayed": 1, "duplicated": 2, "reordered": 1, "corrupted": 1}
+
+
+def test_realtime_torques_corrupted_and_dropped(stack_runner, tmp_path: Path) -> None:
+    # A 10 ms period so that this shared machine keeps up (tests/test_stack.py): the misses here are the
+    # faults'. Cycles 10-12: every torque corrupted (caught: EMCY 3, the miss policy at once); 20-22:
+    # not sent at all (the joint controllers' deadline timers: the miss policy).
+    out = tmp_path / "rt"
+    faults = [{"kind": "corrupt", "frames": ["TORQUE_CMD"], "at_cycle": 10, "cycles": 3},
+              {"kind": "drop", "frames": ["TORQUE_CMD"], "at_cycle": 20, "cycles": 3}]
+    rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.4, "run.period_s": 0.01, "plant.substeps": 12,
+                          "faults": faults}, out, mode="realtime")
+    assert rc == 0 and s is not None, _diag(out)
+    rows, bad = bus_log(out)
+    assert bad == 3
+    torques = torque_cycles(rows)
+    assert not {10, 11, 12, 20, 21, 22} & set(torques) and {9, 13, 19, 23} <= set(torques)
+    # Each joint controller reports each bad torque (of the cycle it computed last: the payload's own
+    # cycle cannot be trusted; a frame come past its deadline may find the next cycle computed).
+    bad_torques = [c for n, c, _ in emcy(rows, EMCY_BAD) if n.startswith("EMCY_JOINT")]
+    assert len(bad_torques) == 18 and set(bad_torques) <= {10, 11, 12, 13} and 10 in bad_torques
+    tr = trace.load(out / trace.TRACES_FILE)
+    assert tr["miss"][10:13].all() and tr["miss"][20:23].all()
+    assert np.all(tr["torque_rx"][10] == INVALID)
+    recs = {r["kind"]: r for r in s["faults"]}
+    assert recs["corrupt"]["detected_cycle"] == 10 and recs["corrupt"]["detection_latency_cycles"] == 0
+    assert recs["drop"]["dropped"] == 3 and recs["drop"]["detected_cycle"] == 20
+    assert recs["drop"]["detected_by"].startswith("joint controllers")
+    nodes = {n["name"]: n for n in s["nodes"]}
+    assert nodes["dynamics"]["frame_faults"] == {"dropped": 3, "delayed": 0, "duplicated": 0, "reordered": 0,
+                                                 "corrupted": 3}

@@ -107,11 +107,13 @@ def record(f: FrameFault, cfg: RunConfig, arrays: dict[str, np.ndarray], rec: di
     # Up to one cycle past the window, or past a burst that outlasts it: a reordered frame's copy comes
     # with the next cycle's.
     w = slice(first, min(max([last, *(k for _, k in acts)]) + 2, n))
-    if f.kind == "delay":
+    # A delay shows as late torques; in realtime so does a lost frame (no receiver is told of it: the joint
+    # controllers' deadline timers find the torque missing).
+    if f.kind == "delay" or (cfg.run.mode == "realtime" and LOST in _marks(f.kind, f)):
         hit = np.flatnonzero(miss_rows[w])
         if hit.size:
             hits.append((first + int(hit[0]), 0, _DETECTED_BY[("delay", 0)]))
-    else:
+    if f.kind != "delay":
         for name in names:
             col = (arrays["torque_rx"] if name == "TORQUE_CMD" else
                    arrays["state_rx"][:, int(name[-1]) - 1:int(name[-1])]) if (

@@ -129,17 +129,17 @@ class JointCtrl(NodeBase):
     def on_invalid(self, name: str, now: float, lost: bool = False) -> list[Frame]:
         """A TORQUE_CMD missing or invalid: the cycle's torque will not come, so the miss policy now (in
         lockstep this is its deadline passing; in realtime there is no point waiting for it)."""
-        if name != "TORQUE_CMD" or self.safe or not self.waiting:
+        if name != "TORQUE_CMD" or self.safe or (lost and not self.waiting):
             return []
-        k = self.cycle
+        k = self.cycle  # its own cycle cannot be trusted: the one computed last (awaited, in lockstep)
         if 0 <= k < self.n_cycles:
             self.tr["torque_rx"][k] |= RX_LOST if lost else RX_INVALID
         if lost:
             self.timing.lost_frames += 1
             out = []
-        else:  # said at once: a corrupted frame is a faulty node, not a late one
+        else:  # said at once, even past the deadline: a corrupted frame is a faulty node, not a late one
             out = [self.emcy(EMCY_BAD_FRAME, k, self.j + 1, self.torque_id & 0xFF)]
-        return self._after_torque(out + self._apply_miss(k))
+        return self._after_torque(out + self._apply_miss(k)) if self.waiting else out
 
     def _after_torque(self, out: list[Frame]) -> list[Frame]:
         if self.deferred_sync is not None and not self.waiting:
