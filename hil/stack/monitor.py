@@ -164,6 +164,8 @@ class Monitor:
         def add(name: str, fn: object, j: int = 0) -> None:
             fid = codec.frame_id(name)
             cls, packer, _, _ = codec.decoder(fid)
+            if codec.crc_of(fid) is not None:
+                packer = None  # unpacked by the codec, which checks the E2E CRC: a corrupted frame is not shown
             self.h[fid] = (fn, packer, cls, j, name == "RUN_CONTROL")
 
         add("SYNC", self.on_sync)
