@@ -153,7 +153,7 @@ def test_duplicates_are_discarded_by_the_counter_check(stack_runner, tmp_path: P
         assert np.array_equal(tr[key], clean[key], equal_nan=True), key
     (rec,) = s["faults"]
     assert rec["duplicated"] == 10 and rec["detected_cycle"] == 20 and rec["detection_latency_cycles"] == 0
-    assert rec["misses"] == 0 and bad == 0
+    assert rec["misses"] == 0 and bad == 0 and rec["discarded"] == 5 * 6 + 5 and "counter check" in rec["reaction"]
 
 
 def test_a_reordered_torque_is_late_for_its_cycle(stack_runner, tmp_path: Path) -> None:
@@ -186,6 +186,8 @@ def test_a_corrupted_payload_is_caught_by_the_crc_and_reported(stack_runner, tmp
     assert np.all(tr["torque_rx"][60:63] == INVALID) and np.flatnonzero(tr["miss"].any(axis=1)).tolist() == [60, 61, 62]
     (rec,) = s["faults"]
     assert rec["corrupted"] == 6 and rec["layer"] == "payload" and rec["stale_states"] == 3 and rec["misses"] == 3
+    assert rec["reaction"] == ("joint controllers: miss policy 'hold' in 3 cycles; "
+                               "coprocessor: 3 joint states replaced by the last good one")
     assert rec["detected_cycle"] == 60 and rec["detection_latency_cycles"] == 0
     texts = [e["text"] for e in s["events"] if e["kind"] == "emcy" and e["code"] == EMCY_BAD]
     assert len(texts) == 21 and "dynamics: bad frame (E2E CRC or range check failed)" in texts

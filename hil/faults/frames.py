@@ -129,7 +129,19 @@ def record(f: FrameFault, cfg: RunConfig, arrays: dict[str, np.ndarray], rec: di
         rec["detected_cycle"], _, rec["detected_by"] = min(hits)
     # The receivers' reactions in the window.
     rec["misses"] = int(miss_rows[w].sum())
+    parts = []
+    if rec["misses"]:
+        parts.append(f"joint controllers: miss policy '{cfg.controller.miss_policy}' in {rec['misses']} cycles")
     if "state_rx" in arrays:
         rec["stale_states"] = int(((arrays["state_rx"][w] & (LOST | INVALID)) != 0).sum())
+        if rec["stale_states"]:
+            parts.append(f"coprocessor: {rec['stale_states']} joint states replaced by the last good one")
+    if "torque_rx" in arrays and "state_rx" in arrays:
+        # (receiver, cycle) pairs: each joint controller discards its copies of a TORQUE_CMD.
+        rec["discarded"] = sum(int(((arrays[key][w] & STALE) != 0).sum()) for key in ("torque_rx", "state_rx"))
+        if rec["discarded"]:
+            parts.append(f"frames of a cycle already handled discarded by the counter check ({rec['discarded']} "
+                         f"receiver-cycles)")
+    rec["reaction"] = "; ".join(parts) or "none needed"
     if rec["injected_cycle"] is None:
         rec["injected"] = False
