@@ -47,7 +47,7 @@ def test_lookups(codec: Codec) -> None:
     assert codec.frame_id("SETPOINT_J2") == 0x042 and codec.name_of(0x042) == "SETPOINT_J2"
     assert codec.bus_of("SYNC") == "ctrl" and codec.bus_of("ENCODER_J1") == "wiring"
     assert set(codec.names("wiring")) >= {"DAC_J6", "STATS_PLANT", "HEARTBEAT_PLANT", "EMCY_PLANT"}
-    assert codec.info("SETPOINT_J1").signals == ("cycle", "q_d", "qd_d", "qdd_d")
+    assert codec.info("SETPOINT_J1").signals == ("cycle", "q_d", "qd_d", "qdd_d", "crc")
 
 
 @pytest.mark.parametrize("pick", ["lo", "hi", "random"])
@@ -131,12 +131,12 @@ def _raw(frame_id: int, data: bytes, extended: bool = False) -> can.Message:
     return can.Message(arbitration_id=frame_id, data=data, is_extended_id=extended, is_fd=len(data) > 8)
 
 
-def _sealed(frame_id: int, data: bytes) -> can.Message:
+def _sealed(frame_id: int, data: bytes, length: int = 16) -> can.Message:
     """A payload with a valid E2E checksum after it (and the padding), as a sender's software makes it."""
     from binascii import crc_hqx
 
     crc = crc_hqx(data, crc_hqx(frame_id.to_bytes(2, "little"), 0xFFFF))
-    return _raw(frame_id, data + crc.to_bytes(2, "little") + b"\0" * 2)
+    return _raw(frame_id, (data + crc.to_bytes(2, "little")).ljust(length, b"\0"))
 
 
 @pytest.mark.parametrize(
@@ -145,7 +145,7 @@ def _sealed(frame_id: int, data: bytes) -> can.Message:
         (_raw(0x7FF, b"\0" * 8), "0x7FF"),  # unknown id
         (_raw(0x020, b"\0" * 8, extended=True), "0x020"),  # known id, but extended
         (_raw(0x020, b"\0" * 3), r"0x020 \(SYNC\): 3 bytes"),  # wrong length
-        (_raw(0x041, struct.pack("<Hfffxx", 1, 100.0, 0, 0)), r"0x041 \(SETPOINT_J1\): q_d"),  # out of range
+        (_sealed(0x041, struct.pack("<Hfff", 1, 100.0, 0, 0)), r"0x041 \(SETPOINT_J1\): q_d"),  # out of range
         (_sealed(0x101, struct.pack("<HHff", 1, 2, math.nan, 0)), r"0x101 \(JOINT_STATE_J1\): qd_est"),  # NaN
         (_raw(0x101, struct.pack("<HHffHxx", 1, 2, 0, 0, 0)), r"0x101 \(JOINT_STATE_J1\): CRC mismatch"),
         (_raw(0x70B, bytes([9, 0])), r"0x70B \(HEARTBEAT_JOINT_1\): state"),  # not in the value table

@@ -211,6 +211,30 @@ def test_torques_lost_past_the_watchdog_stop_the_run(stack_runner, tmp_path: Pat
     assert s["deadline"]["cycles_run"] == 56
 
 
+def test_setpoints_missing_late_or_corrupted_hold_the_last_one(stack_runner, tmp_path: Path) -> None:
+    # The supervisor's setpoints: joint 2's lost in cycles 30-33, all six corrupted in 50-51, joint 1's of
+    # cycle 70 behind that of 71, joint 3's of 80-81 sent 900 us late (past its cycle's SYNC, 800 us after).
+    faults = [{"kind": "drop", "frames": ["SETPOINT_J2"], "at_cycle": 30, "cycles": 4},
+              {"kind": "corrupt", "node": "supervisor", "at_cycle": 50, "cycles": 2},
+              {"kind": "reorder", "frames": ["SETPOINT_J1"], "at_cycle": 70, "cycles": 1},
+              {"kind": "delay", "frames": ["SETPOINT_J3"], "at_cycle": 80, "cycles": 2, "delay_us": 900.0}]
+    s, tr, rows, bad = run_and_check(stack_runner, tmp_path / "setpoints", faults)
+    assert bad == 12
+    sp = {j: [sig["cycle"] for name, sig in rows if name == f"SETPOINT_J{j}"] for j in (1, 2, 3)}
+    assert sp[2] == [k for k in range(N) if not (30 <= k <= 33 or 50 <= k <= 51)]
+    assert sp[1] == [k for k in range(70) if k not in (50, 51)] + [71, 70, *range(72, N)]
+    assert sp[3] == [k for k in range(N) if k not in (50, 51, 80, 81)]  # lockstep: lost for its cycle
+    rx = tr["setpoint_rx"]
+    assert np.argwhere(rx[:, 1] == LOST).ravel().tolist() == [30, 31, 32, 33]
+    assert np.all(rx[50:52] == INVALID) and rx[70, 0] == LOST | STALE and rx[80:82, 2].tolist() == [LOST, LOST]
+    assert sorted(c for n, c, _ in emcy(rows, EMCY_BAD)) == [50] * 6 + [51] * 6
+    recs = s["faults"]
+    assert [r["detected_cycle"] for r in recs] == [30, 50, 70, 80]
+    assert all(r["detection_latency_cycles"] == 0 for r in recs)
+    assert [r["stale_setpoints"] for r in recs] == [4, 12, 1, 2]
+    assert not tr["miss"].any()  # the torques were on time throughout
+
+
 # -- the reference: the plan's determinism and what it means ---------------------------------------------------
 
 def test_the_plan_is_a_function_of_the_seed() -> None:
@@ -253,6 +277,7 @@ def test_every_single_bit_flip_of_a_torque_is_caught() -> None:
     [
         ('kind = "drop"\nframes = ["NO_SUCH_FRAME"]', "faults.0.frames"),
         ('kind = "corrupt"\nframes = ["SYNC"]', "faults.0.frames"),
+        ('kind = "drop"\nframes = ["SETPOINT_J1"]\nnode = "dynamics"', "faults.0.node"),
         ('kind = "duplicate"\nnode = "joint_9"', "faults.0.node"),
         ('kind = "reorder"\nnode = "plant"', "faults.0.node"),
         ('kind = "drop"\nprobability = 1.5\nframes = ["TORQUE_CMD"]', "faults.0.drop.probability"),
@@ -262,7 +287,7 @@ def test_every_single_bit_flip_of_a_torque_is_caught() -> None:
         ('kind = "corrupt"\nframes = ["TORQUE_CMD"]\nlayer = "bits"', "faults.0.corrupt.layer"),
         ('kind = "drop"', "faults.0.drop.frames"),
     ],
-    ids=["unknown-frame", "not-a-target", "unknown-node", "node-sends-none", "probability-above-1",
+    ids=["unknown-frame", "not-a-target", "not-that-nodes", "unknown-node", "node-sends-none", "probability-above-1",
          "negative-delay", "negative-time", "zero-burst", "unknown-layer", "no-target"],
 )
 def test_bad_frame_fault_configs_exit_2_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture,

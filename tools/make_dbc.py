@@ -213,6 +213,7 @@ def frames() -> list[Frame]:
                     Sig("q_d", "f32", "rad", -7.0, 7.0),
                     Sig("qd_d", "f32", "rad/s", -50.0, 50.0),
                     Sig("qdd_d", "f32", "rad/s^2", -2000.0, 2000.0),
+                    CRC,  # in the two bytes the frame had spare
                 ),
                 ("DYNAMICS", f"JOINT_{j}"),
                 cycle_ms=PERIOD_MS,

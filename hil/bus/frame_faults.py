@@ -19,7 +19,8 @@ Where each kind acts:
   barrier counts it. The bus tap does not log it. A reordered frame's real copy follows the next cycle's
   and is discarded by the receivers' counter check (the frames' `cycle` signal). A delay is put on the
   CAN timing model (`hil.bus.timeline`): the frame is ready that much later, so the torques' arrival,
-  judged against the deadline, moves. Corruption and duplicates are written as in realtime.
+  judged against the deadline, moves; a setpoint delayed past its cycle's SYNC is missing for it.
+  Corruption and duplicates are written as in realtime.
 * the reference (`hil.sim.engine`): the same, in `engine_drain`, frame by frame in send order.
 
 Corrupted payloads are caught by the receivers' own checks: the E2E CRC-16 and the DBC ranges
@@ -33,6 +34,7 @@ from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING, Any
 
 from hil.bus.codec import Codec, FrameError
+from hil.bus.timeline import SETPOINT_PHASE
 from hil.node import unwrap16
 from hil.plant.noise import uniform
 
@@ -45,8 +47,9 @@ STREAM = 200  # noise streams 200 + 8 i + ...: fault i's draws, apart from every
 
 
 def targets(n_joints: int) -> dict[str, str]:
-    """The frames frame faults act on, and who sends each: the torque path of every cycle."""
-    return {"TORQUE_CMD": "dynamics", **{f"JOINT_STATE_J{j}": f"joint_{j}" for j in range(1, n_joints + 1)}}
+    """The frames frame faults act on, and who sends each: the torque path of every cycle, and the setpoints."""
+    return {"TORQUE_CMD": "dynamics", **{f"JOINT_STATE_J{j}": f"joint_{j}" for j in range(1, n_joints + 1)},
+            **{f"SETPOINT_J{j}": "supervisor" for j in range(1, n_joints + 1)}}
 
 
 def resolve(frames: Sequence[str], node: str | None, n_joints: int) -> list[str]:
@@ -75,6 +78,7 @@ class FramePlan:
         from hil.config import CorruptFault, DelayFault, DropFault, DuplicateFault, ReorderFault
 
         period = cfg.run.period_s
+        setpoint_slack_us = (1.0 - SETPOINT_PHASE) * period * 1e6
         for i, f in enumerate(cfg.faults):
             acts: list[tuple[str, int]] = []
             self.acts.append(acts)
@@ -117,6 +121,10 @@ class FramePlan:
                     row = self._row(self.delay, fid, 0.0)
                     for k in hit:
                         row[k] += f.delay_us + f.jitter_us * uniform(self.seed, k, fid, stream + 2)
+                        if name.startswith("SETPOINT") and not self.realtime and row[k] >= setpoint_slack_us:
+                            # Lockstep: sent at SETPOINT_PHASE of the cycle before its own, it comes after
+                            # its cycle's SYNC: missing for it (the timing model carries no setpoint's end).
+                            self._row(self.absent, fid, False)[k] = True
                     acts += [(name, k) for k in hit]
         self.ids = frozenset({*self.absent, *self.bits, *self.copies, *self.delay})
         self.by_name = {codec.name_of(fid): fid for fid in self.ids}

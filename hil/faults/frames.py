@@ -1,4 +1,4 @@
-"""Frame faults: `drop`, `delay`, `duplicate`, `reorder`, `corrupt` on the torque path's frames.
+"""Frame faults: `drop`, `delay`, `duplicate`, `reorder`, `corrupt` on the torque path's frames and the setpoints.
 
 They act where frames are sent and received (`hil.bus.frame_faults`: the shells' send and deliver, the
 reference's drain) and, for a delay in lockstep, on the CAN timing model. What detects each:
@@ -10,6 +10,9 @@ reference's drain) and, for a delay in lockstep, on the CAN timing model. What d
 * JOINT_STATE_Jj: the coprocessor. Missing or invalid: it computes with that joint's stale state (and
   says EMCY 3 for an invalid one); a copy: discarded. Its `state_rx` trace marks each. Late: the
   torques are late (the joint controllers' deadline).
+* SETPOINT_Jj: its joint controller. Missing (or, in lockstep, delayed past its cycle's SYNC) or invalid:
+  it runs the cycle on the setpoint it used last (EMCY 3 for an invalid one); a copy or an older one:
+  discarded. Its `setpoint_rx` trace marks each.
 """
 
 from __future__ import annotations
@@ -68,10 +71,23 @@ _DETECTED_BY = {
     ("JOINT_STATE", LOST): "coprocessor: joint state missing (computed with the stale state)",
     ("JOINT_STATE", INVALID): "coprocessor: E2E CRC / range check (EMCY 3; computed with the stale state)",
     ("JOINT_STATE", STALE): "coprocessor: counter check (a second or older joint state, discarded)",
+    ("SETPOINT", LOST): "joint controller: setpoint missing at its cycle (the last one used)",
+    ("SETPOINT", INVALID): "joint controller: E2E CRC / range check (EMCY 3; the last setpoint used)",
+    ("SETPOINT", STALE): "joint controller: counter check (a second or older setpoint, discarded)",
     ("delay", 0): "joint controllers: the torques past the deadline (miss policy, EMCY 1)",
 }
 _COUNTED = {"drop": "dropped", "delay": "delayed", "duplicate": "duplicated", "reorder": "reordered",
             "corrupt": "corrupted"}
+
+
+def _rx(arrays: dict[str, np.ndarray], name: str) -> np.ndarray | None:
+    """The receivers' marks of frame `name`, one row per cycle (any receiver)."""
+    if name == "TORQUE_CMD":
+        a = arrays.get("torque_rx")
+        return None if a is None else np.bitwise_or.reduce(a, axis=1)
+    j = int(name.rsplit("_J", 1)[1]) - 1
+    a = arrays.get("state_rx" if name.startswith("JOINT_STATE") else "setpoint_rx")
+    return None if a is None else a[:, j]
 
 
 def _marks(kind: str, f: FrameFault) -> tuple[int, ...]:
@@ -107,21 +123,21 @@ def record(f: FrameFault, cfg: RunConfig, arrays: dict[str, np.ndarray], rec: di
     # Up to one cycle past the window, or past a burst that outlasts it: a reordered frame's copy comes
     # with the next cycle's.
     w = slice(first, min(max([last, *(k for _, k in acts)]) + 2, n))
-    # A delay shows as late torques; in realtime so does a lost frame (no receiver is told of it: the joint
-    # controllers' deadline timers find the torque missing).
-    if f.kind == "delay" or (cfg.run.mode == "realtime" and LOST in _marks(f.kind, f)):
+    # A delay of the torque path shows as late torques; in realtime so does a lost frame (no receiver is
+    # told of it: the joint controllers' deadline timers find the torque missing).
+    on_path = [name for name in names if not name.startswith("SETPOINT")]
+    if (f.kind == "delay" and on_path) or (cfg.run.mode == "realtime" and LOST in _marks(f.kind, f)):
         hit = np.flatnonzero(miss_rows[w])
         if hit.size:
             hits.append((first + int(hit[0]), 0, _DETECTED_BY[("delay", 0)]))
-    if f.kind != "delay":
-        for name in names:
-            col = (arrays["torque_rx"] if name == "TORQUE_CMD" else
-                   arrays["state_rx"][:, int(name[-1]) - 1:int(name[-1])]) if (
-                "torque_rx" in arrays and "state_rx" in arrays) else None
-            if col is None:
-                continue
-            for order, mark in enumerate(_marks(f.kind, f)):
-                hit = np.flatnonzero((col[w] & mark).any(axis=1))
+    for name in names:
+        col = _rx(arrays, name)
+        # A setpoint late past its cycle is missing for it (lockstep; in realtime its joint controller
+        # finds it so at its SYNC).
+        marks = (LOST,) if f.kind == "delay" and name.startswith("SETPOINT") else _marks(f.kind, f)
+        if col is not None:
+            for order, mark in enumerate(marks):
+                hit = np.flatnonzero((col[w] & mark) != 0)
                 if hit.size:
                     what = _DETECTED_BY[(name.rstrip("0123456789").removesuffix("_J"), mark)]
                     hits.append((first + int(hit[0]), order, what))
@@ -136,9 +152,14 @@ def record(f: FrameFault, cfg: RunConfig, arrays: dict[str, np.ndarray], rec: di
         rec["stale_states"] = int(((arrays["state_rx"][w] & (LOST | INVALID)) != 0).sum())
         if rec["stale_states"]:
             parts.append(f"coprocessor: {rec['stale_states']} joint states replaced by the last good one")
-    if "torque_rx" in arrays and "state_rx" in arrays:
+    if "setpoint_rx" in arrays:
+        rec["stale_setpoints"] = int(((arrays["setpoint_rx"][w] & (LOST | INVALID)) != 0).sum())
+        if rec["stale_setpoints"]:
+            parts.append(f"joint controllers: {rec['stale_setpoints']} setpoints replaced by the last one used")
+    keys = [key for key in ("torque_rx", "state_rx", "setpoint_rx") if key in arrays]
+    if keys:
         # (receiver, cycle) pairs: each joint controller discards its copies of a TORQUE_CMD.
-        rec["discarded"] = sum(int(((arrays[key][w] & STALE) != 0).sum()) for key in ("torque_rx", "state_rx"))
+        rec["discarded"] = sum(int(((arrays[key][w] & STALE) != 0).sum()) for key in keys)
         if rec["discarded"]:
             parts.append(f"frames of a cycle already handled discarded by the counter check ({rec['discarded']} "
                          f"receiver-cycles)")

@@ -67,6 +67,10 @@ class JointCtrl(NodeBase):
         # numpy scalars on the 2 ms path).
         self.sp = [(0.0, 0.0, 0.0)] * 4
         self.sp_cycle = [-1] * 4
+        self.sp_last = -1  # the newest setpoint cycle received, or found missing (the counter check)
+        self.sp_bad = [-1] * 4  # lockstep: setpoint cycles missing or invalid (the last one used stands in)
+        self.sp_used = (0.0, 0.0, 0.0)
+        self.setpoint_id = codec.frame_id("SETPOINT" + sfx)
         self.enc = 0.0
         self.enc_cycle = -1
         self.prev_enc: float | None = None
@@ -96,6 +100,7 @@ class JointCtrl(NodeBase):
             "miss": np.zeros(n, dtype=np.int8),
             "safe": np.zeros(n, dtype=np.int8),
             "torque_rx": np.zeros(n, dtype=np.int8),
+            "setpoint_rx": np.zeros(n, dtype=np.int8),
         }
 
     # -- frames -------------------------------------------------------------
@@ -106,6 +111,14 @@ class JointCtrl(NodeBase):
 
     def on_setpoint(self, f: Frame, now: float) -> list[Frame]:
         k = unwrap16(f.cycle, max(self.sync_cycle, 0))
+        if k <= self.sp_last:
+            # The counter check: one sender sends them in cycle order, so this is a copy or a frame
+            # overtaken by a newer one.
+            self.timing.late_frames += 1
+            if 0 <= k < self.n_cycles:
+                self.tr["setpoint_rx"][k] |= RX_STALE
+            return []
+        self.sp_last = k
         self.sp[k & 3] = (f.q_d, f.qd_d, f.qdd_d)
         self.sp_cycle[k & 3] = k
         return self._try_compute(now)
@@ -128,7 +141,10 @@ class JointCtrl(NodeBase):
 
     def on_invalid(self, name: str, now: float, lost: bool = False) -> list[Frame]:
         """A TORQUE_CMD missing or invalid: the cycle's torque will not come, so the miss policy now (in
-        lockstep this is its deadline passing; in realtime there is no point waiting for it)."""
+        lockstep this is its deadline passing; in realtime there is no point waiting for it). A setpoint
+        missing or invalid: its cycle runs on the last good one."""
+        if name.startswith("SETPOINT"):
+            return self._setpoint_invalid(now, lost)
         if name != "TORQUE_CMD" or self.safe or (lost and not self.waiting):
             return []
         k = self.cycle  # its own cycle cannot be trusted: the one computed last (awaited, in lockstep)
@@ -140,6 +156,19 @@ class JointCtrl(NodeBase):
         else:  # said at once, even past the deadline: a corrupted frame is a faulty node, not a late one
             out = [self.emcy(EMCY_BAD_FRAME, k, self.j + 1, self.torque_id & 0xFF)]
         return self._after_torque(out + self._apply_miss(k)) if self.waiting else out
+
+    def _setpoint_invalid(self, now: float, lost: bool) -> list[Frame]:
+        k = self.sp_last + 1  # the next in cycle order (the payload's own cycle cannot be trusted)
+        self.sp_last = k
+        self.sp_bad[k & 3] = k
+        if 0 <= k < self.n_cycles:
+            self.tr["setpoint_rx"][k] |= RX_LOST if lost else RX_INVALID
+        if lost:
+            self.timing.lost_frames += 1
+            out = []
+        else:
+            out = [self.emcy(EMCY_BAD_FRAME, k, self.j + 1, self.setpoint_id & 0xFF)]
+        return out + self._try_compute(now)
 
     def _after_torque(self, out: list[Frame]) -> list[Frame]:
         if self.deferred_sync is not None and not self.waiting:
@@ -182,7 +211,7 @@ class JointCtrl(NodeBase):
         if self.enc_cycle != k and not self.realtime:
             return []  # lockstep: wait for this cycle's encoder
         r = k & 3
-        if self.sp_cycle[r] != k and not self.realtime:
+        if self.sp_cycle[r] != k and not self.realtime and self.sp_bad[r] != k:
             self.retry_due = now + MAILBOX_RETRY_S
             return []
         t0 = time.perf_counter()
@@ -190,10 +219,18 @@ class JointCtrl(NodeBase):
         if not fresh:
             self.timing.late_frames += 1  # realtime: computing on a stale count
         if self.sp_cycle[r] == k:
-            q_d, qd_d, qdd_d = self.sp[r]
+            sp = self.sp[r]
+        elif self.realtime:
+            # Setpoint late: the newest one there is (the ring holds four cycles).
+            sp = self.sp[self.sp_cycle.index(max(self.sp_cycle))]
+            if k < self.n_cycles:
+                self.tr["setpoint_rx"][k] |= RX_LOST
         else:
-            # Realtime, setpoint late: the newest one there is (the ring holds four cycles).
-            q_d, qd_d, qdd_d = self.sp[self.sp_cycle.index(max(self.sp_cycle))]
+            # Lockstep, its setpoint missing: the one the last cycle used (whether a later one is in yet
+            # depends on the order the mailboxes are read in).
+            sp = self.sp_used
+        self.sp_used = sp
+        q_d, qd_d, qdd_d = sp
         q = encoder_angle(self.enc, self.cpr)
         if fresh:
             if self.prev_enc is None:

@@ -17,7 +17,7 @@ def merge(parts: list[dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
         out.update(p)
     n = out["q_d"].shape[1] if "q_d" in out else 0
     # Per-joint columns recorded by the joint controllers, stacked into (N, n) arrays.
-    for key in ("enc", "q", "qd_est", "u", "code", "miss", "safe", "torque_rx"):
+    for key in ("enc", "q", "qd_est", "u", "code", "miss", "safe", "torque_rx", "setpoint_rx"):
         cols = [out.pop(f"{key}_j{j}") for j in range(1, n + 1) if f"{key}_j{j}" in out]
         if len(cols) == n and n:
             out[key] = np.stack(cols, axis=1)
