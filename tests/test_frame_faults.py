@@ -377,3 +377,24 @@ def test_realtime_torques_corrupted_and_dropped(stack_runner, tmp_path: Path) ->
     nodes = {n["name"]: n for n in s["nodes"]}
     assert nodes["dynamics"]["frame_faults"] == {"dropped": 3, "delayed": 0, "duplicated": 0, "reordered": 0,
                                                  "corrupted": 3}
+
+
+@pytest.mark.parametrize(
+    ("example", "rc_want", "want"),
+    [
+        ("torque_drops.toml", 0, {"dropped": 43, "injected_cycle": 526, "detected_cycle": 526, "misses": 43,
+                                  "safe_state_cycle": None, "stopped_at_cycle": None}),
+        ("corrupt_torques.toml", 1, {"corrupted": 101, "injected_cycle": 500, "detected_cycle": 500, "misses": 100,
+                                     "safe_state_cycle": {f"joint_{j}": 599 for j in range(1, 7)},
+                                     "stopped_at_cycle": 600}),
+    ],
+)
+def test_the_examples_do_what_docs_faults_md_says(stack_runner, tmp_path: Path, example: str, rc_want: int,
+                                                  want: dict) -> None:
+    cfg = load_config(Path(__file__).parents[1] / "configs" / "faults" / example)  # the default run and its fault
+    out = tmp_path / example.removesuffix(".toml")
+    s, _, _, _ = run_and_check(stack_runner, out, [f.model_dump(mode="json") for f in cfg.faults], rc_want,
+                               **{"run.trajectory": "T1"})
+    (rec,) = s["faults"]
+    assert {k: rec[k] for k in want} == want
+    assert rec["detection_latency_cycles"] == 0
