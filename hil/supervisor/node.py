@@ -22,6 +22,7 @@ from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
 from hil.faults.sensors import EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK, EMCY_JOINT_LIMIT, EMCY_SATURATION
+from hil.joint_ctrl.node import EMCY_BAD_FRAME
 from hil.node import COMMANDS, IDLE_S, NEVER, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
 from hil.trajectory import Trajectory
 
@@ -32,7 +33,8 @@ STATS_POLL_S = 0.005
 EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state",
              EMCY_SATURATION: "amplifier saturated (current limit)",
              EMCY_ENCODER_JUMP: "encoder jump (implausible reading): zero torque latched",
-             EMCY_ENCODER_STUCK: "encoder stuck (no count change under a large torque): zero torque latched"}
+             EMCY_ENCODER_STUCK: "encoder stuck (no count change under a large torque): zero torque latched",
+             EMCY_BAD_FRAME: "bad frame (E2E CRC or range check failed)"}
 EMCY_SAFE_STATE = 2
 # A joint that reports one of these no longer follows the trajectory: the supervisor e-stops.
 ESTOP_CODES = frozenset({EMCY_SAFE_STATE, EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK})
@@ -267,6 +269,21 @@ class Supervisor(NodeBase):
         if unwrap16(f.cycle, max(self.cycle, 0)) != self.cycle:
             return []
         self.seen[self.n if j is None else j] = True
+        return self._barrier(now)
+
+    def on_invalid(self, name: str, now: float, lost: bool = False) -> list[Frame]:
+        """Lockstep: a joint state or the torques of this cycle missing or invalid still close their part of
+        the cycle's barrier (its payload, and so its following error, is not used)."""
+        if self.realtime or self.state != "RUN" or self.finished:
+            return []
+        j = self.state_names.get(name)
+        if j is None and not (name == "TORQUE_CMD" and self.uses_dynamics):
+            return []
+        self.seen[self.n if j is None else j] = True
+        return self._barrier(now)
+
+    def _barrier(self, now: float) -> list[Frame]:
+        """Lockstep: once the cycle's traffic is complete, the next cycle (or the stop)."""
         if not self.seen.all():
             return []
         self.timing.record(self.cycle, 0.0, 0.0)
