@@ -137,6 +137,12 @@ class SafetySection(_Strict):
     safe_state: Literal["hold", "zero"] = "hold"
     # The supervisor stops the run (e-stop, FAULT) when a joint's following error |q_d - q| passes this.
     following_error_rad: PerJoint = Field(default_factory=lambda: [1.0] * 6)
+    # What the run does once the supervisor has lost a node (its heartbeat, docs/faults.md): "stop"
+    # it (FAULT, exit 1); "continue" degraded, taking the node back when it rejoins; "pause" (hold the
+    # next cycle until the node is back, after a restart; stop if it cannot come back).
+    on_node_loss: Literal["stop", "continue", "pause"] = "stop"
+    # Realtime: how long a pause waits for the lost node (wall clock) before it stops the run.
+    pause_timeout_s: float = Field(10.0, gt=0.0, le=3600.0)
 
     @field_validator("following_error_rad")
     @classmethod
@@ -261,7 +267,68 @@ class BitrateFault(_Fault):
     data_bitrate: int | None = Field(None, gt=0, le=8_000_000)
 
 
-Fault = Annotated[BabbleFault | BitrateFault, Field(discriminator="kind")]
+class _NodeFault(_Fault):
+    """A fault of one node of the process table (hil/stack/processes.py), by its role."""
+
+    node: str = Field(min_length=1, max_length=32, description="a node role: joint_3, dynamics, ...")
+
+
+class CrashFault(_NodeFault):
+    """The node's process is SIGKILLed at the fault's start (and stays dead)."""
+
+    kind: Literal["crash"]
+    probability: float = Field(1.0, ge=1.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _no_length(self) -> CrashFault:
+        if self.duration_s is not None or self.cycles is not None:
+            raise ValueError("cycles: a crash lasts to the end of the run (a restart comes back)")
+        return self
+
+
+class HangFault(_NodeFault):
+    """The node stops answering but stays alive, for the fault's window."""
+
+    kind: Literal["hang"]
+    probability: float = Field(1.0, ge=1.0, le=1.0)
+
+
+class SlowFault(_NodeFault):
+    """The node's compute takes `extra_us` (plus a seeded +- `jitter_us`) longer in each cycle it acts."""
+
+    kind: Literal["slow"]
+    extra_us: float = Field(gt=0.0, le=100_000.0)
+    jitter_us: float = Field(0.0, ge=0.0, le=100_000.0)
+
+
+class RestartFault(_NodeFault):
+    """A crash, then the node's process starts again `delay_s` (or `delay_cycles`) later and rejoins."""
+
+    kind: Literal["restart"]
+    probability: float = Field(1.0, ge=1.0, le=1.0)
+    delay_s: float | None = Field(None, gt=0.0, le=600.0)
+    delay_cycles: int | None = Field(None, ge=2, le=10_000_000)
+
+    @model_validator(mode="after")
+    def _one_delay(self) -> RestartFault:
+        if (self.delay_s is None) == (self.delay_cycles is None):
+            raise ValueError("delay_s: give delay_s or delay_cycles (one of them)")
+        if self.duration_s is not None or self.cycles is not None:
+            raise ValueError("cycles: a restart lasts its delay (delay_s or delay_cycles)")
+        return self
+
+
+class BusOffFault(_NodeFault):
+    """The node off the bus (nothing it sends arrives, it receives nothing) for the window, then it
+    recovers after 128 x 11 recessive bits, as a CAN controller does."""
+
+    kind: Literal["bus_off"]
+    probability: float = Field(1.0, ge=1.0, le=1.0)
+
+
+NodeFault = CrashFault | HangFault | SlowFault | RestartFault | BusOffFault
+Fault = Annotated[BabbleFault | BitrateFault | CrashFault | HangFault | SlowFault | RestartFault | BusOffFault,
+                  Field(discriminator="kind")]
 
 
 class RunConfig(_Strict):

@@ -113,6 +113,8 @@ class NodeBase:
         self.n_cycles = n_cycles
         self.timing = Timing(n_cycles)
         self.done = False  # set once the node has nothing more to do (after SHUTDOWN)
+        self.last_done = -1  # the last cycle whose work the node has finished (a lockstep crash waits for it)
+        self.rejoined_at: int | None = None  # a restarted node: the cycle it rejoins at (-1: the next one)
         self.exit_code = 0  # what the process exits with once done
         # Set by a handler: a realtime shell holds the frames it returned this long after the
         # frame's arrival (a modeled compute time); lockstep and the engine ignore it.
@@ -198,6 +200,15 @@ class NodeBase:
 
     def on_cycle_timer(self, now: float) -> list[Frame]:
         return []
+
+    def rejoin(self, k: int) -> list[Frame]:
+        """A restarted node, up again during the run: its boot-up heartbeat (state BOOT, as a CANopen
+        node's boot-up message), then it is in the run from cycle k on (-1: from the next SYNC)."""
+        self.state = "BOOT"
+        out = [self.heartbeat()]
+        self.state = "RUN"
+        self.rejoined_at = k
+        return out
 
     def boot(self) -> list[Frame]:
         """Frames sent once the node is up, before the run."""

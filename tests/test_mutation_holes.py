@@ -307,7 +307,7 @@ def test_joint_realtime_misses_apply_the_policy_and_emcy_marks_the_streak(policy
     assert names(out) == ["JOINT_STATE_J3"] and jc.waiting
     assert jc.cycle_timer() == pytest.approx(deadline, abs=1e-12)
     assert only(torque(jc, 0, 0.0005, 1234), "DAC_J3").code == 1234.0  # on time: the coprocessor's code
-    assert jc.cycle_timer() == math.inf
+    assert jc.cycle_timer() == jc.sync_time + jc.sync_limit_s  # no torque awaited: only the SYNC watchdog
     # Cycle 1 misses (the deadline timer), cycle 2 misses (SYNC 3 comes while it still waits), cycle 3 is on time.
     joint_cycle(jc, 1, T)
     assert jc.on_cycle_timer(T + deadline - 1e-6) == []

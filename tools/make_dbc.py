@@ -45,6 +45,12 @@ EMCY_CODE = {
     4: "SATURATION",
     5: "WATCHDOG",
     6: "INTERNAL",
+    # Node and bus-off faults (hil.faults.nodes).
+    32: "SYNC_LOST",
+    33: "BUS_OFF_RECOVERED",
+    34: "STATE_MISSING",
+    35: "NODE_LOST",
+    36: "NODE_BACK",
 }
 
 # kind -> (bits, signed, float, natural min, natural max)

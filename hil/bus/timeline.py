@@ -21,7 +21,7 @@ bus pushes the torques past the deadline as it would on a real bus.
 from __future__ import annotations
 
 import heapq
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from hil.bus.codec import Codec
@@ -107,6 +107,8 @@ class Timeline:
     hb_ids: dict[str, int] = field(default_factory=dict)  # node name -> node id, for the heartbeats
     babble: tuple[Babble, ...] = ()
     slow: tuple[SlowBus, ...] = ()
+    # A slow joint controller (`slow` node fault): (cycle, joint 1..n) -> its extra compute, µs.
+    joint_slow: Callable[[int, int], float] | None = None
 
     @classmethod
     def from_config(cls, codec: Codec, ctrl: BusSettings, n_joints: int, joint_compute_us: float,
@@ -148,8 +150,9 @@ class Timeline:
                 ready = 0.0 if node == "supervisor" else sync_end
                 reqs.append(self._request(f"HEARTBEAT_{node.upper()}", ready, rates))
         first_state = len(reqs)
-        reqs += [self._request(f"JOINT_STATE_J{j}", sync_end + self.joint_compute_us, rates)
-                 for j in range(1, self.n_joints + 1)]
+        extra = self.joint_slow
+        reqs += [self._request(f"JOINT_STATE_J{j}", sync_end + self.joint_compute_us + (extra(k, j) if extra else 0.0),
+                               rates) for j in range(1, self.n_joints + 1)]
         done = arbitrate(reqs)
         states_in = max(done[first_state:first_state + self.n_joints])
         reqs.append(self._request("TORQUE_CMD", states_in + dynamics_compute_us, rates))

@@ -21,6 +21,7 @@ from hil.bus.codec import Codec
 from hil.bus.timeline import Timeline
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
+from hil.faults.nodes import EMCY_STATE_MISSING, node_plan
 from hil.node import Frame, NodeBase, unwrap16
 
 
@@ -67,6 +68,11 @@ class Dynamics(NodeBase):
         self.sync_cycle = -1
         self.sync_time = 0.0
         self.cpr = arm.encoder_counts
+        # Node faults (lockstep plan): a joint controller away sends no state; this cycle is computed on
+        # its last one (stale), and said on the bus when that starts (EMCY 34) and ends (EMCY 0).
+        self.plan = node_plan(cfg, n_cycles)
+        self.away = [f"joint_{j}" for j in range(1, n + 1)] if self.plan.any_away and not self.realtime else []
+        self.stale_streak = [0] * n
         # Load the compiled kernel now, not on the first cycle's deadline.
         rnea_k(arm.P, self.q, self.qd, self.u, 1.0, self.ws.W, self.tau)
         self.tr = {
@@ -75,6 +81,7 @@ class Dynamics(NodeBase):
             "tau_coriolis": np.full((n_cycles, n), np.nan),
             "tau_gravity": np.full((n_cycles, n), np.nan),
             "t_done_us": np.full(n_cycles, np.nan),
+            "state_missing": np.zeros((n_cycles, n), dtype=np.int8),
         }
 
     def on_state(self, f: Frame, now: float) -> list[Frame]:
@@ -99,7 +106,31 @@ class Dynamics(NodeBase):
         if self.n_have == self.n:
             self._clear()
             return self._compute(k, now)
+        if self.away:
+            missing = [i for i, role in enumerate(self.away) if self.plan.away(role, k)]
+            if missing and self.n_have + len(missing) == self.n and not any(self.have[i] for i in missing):
+                self._clear()
+                return self._stale(k, missing) + self._compute(k, now)
         return []
+
+    def _stale(self, k: int, missing: list[int]) -> list[Frame]:
+        out: list[Frame] = []
+        for j in range(self.n):
+            if j in missing:
+                if 0 <= k < self.n_cycles:
+                    self.tr["state_missing"][k, j] = 1
+                self.stale_streak[j] += 1
+                if self.stale_streak[j] == 1:
+                    out.append(self.emcy(EMCY_STATE_MISSING, k, j + 1))
+        return out
+
+    def _stale_ended(self, k: int) -> list[Frame]:
+        out: list[Frame] = []
+        for j, n in enumerate(self.stale_streak):
+            if n and not (0 <= k < self.n_cycles and self.tr["state_missing"][k, j]):
+                out.append(self.emcy(0, k, j + 1, min(n, 255)))
+                self.stale_streak[j] = 0
+        return out
 
     def _clear(self) -> None:
         self.have = [False] * self.n
@@ -111,21 +142,26 @@ class Dynamics(NodeBase):
 
     def _compute(self, k: int, now: float) -> list[Frame]:
         t0 = time.perf_counter()
+        self.last_done = k
         P, W = self.arm.P, self.ws.W
         qd = self.qd if self.scheme.law == "CT" else self.zero  # RCT: RNEA at qd = 0 drops h
         rnea_k(P, self.q, qd, self.u, 1.0, W, self.tau)
         fs, bits, q = self.fs_list, self.bits_list, self.quantize
         codes = [dac_code(tau, fs[j], bits[j], q) for j, tau in enumerate(self.tau.tolist())]
         exec_us = (time.perf_counter() - t0) * 1e6
+        extra = self.plan.slow_us("dynamics", k) if self.plan.slows else 0.0
         if self.realtime:
             c = exec_us
+            if extra > 0.0:
+                c += extra  # a slow coprocessor: its torques held that much longer
+                self.send_delay_s = c * 1e-6
             if not self.measured:
                 # Modeled: the coprocessor takes the modeled time; the shell holds the frame
                 # until it has passed since the last joint state came in.
                 c = self.compute_us
                 if self.jitter_us > 0:
                     c = max(0.0, c + self.rng.normal(0.0, self.jitter_us))
-                c = max(c, exec_us)
+                c = max(c, exec_us) + extra
                 self.send_delay_s = c * 1e-6
             # From SYNC's arrival to the torques going out: the wait for the CPU after the last joint
             # state came in (`handled_at`, set by the shell) counts, as it would on the real bus.
@@ -134,9 +170,11 @@ class Dynamics(NodeBase):
             c = exec_us if self.measured else self.compute_us
             if self.jitter_us > 0:
                 c = max(0.0, c + self.rng.normal(0.0, self.jitter_us))
-            t_done = self.timeline.torque_done_us(k, c)
+            t_done = self.timeline.torque_done_us(k, c + extra)
         self.timing.record(k, (now - self.sync_time) * 1e6 if self.realtime else 0.0, exec_us)
         out: list[Frame] = [self._Torque._make((k & 0xFFFF, int(min(round(t_done), 65535)), *codes))]
+        if self.away and any(self.stale_streak):
+            out += self._stale_ended(k)
         if 0 <= k < self.n_cycles:
             self._record(k, t_done)
         return out

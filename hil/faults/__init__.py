@@ -4,6 +4,8 @@ One module per family of kinds, each saying where its faults act and what detect
 
 * `hil.faults.timing`: `babble` and `bitrate`, on the control bus's CAN timing model
   (`hil.bus.timeline`), lockstep's virtual timeline.
+* `hil.faults.nodes`: `crash`, `hang`, `slow`, `restart`, `bus_off`, by the launcher and the node's
+  shell; in lockstep from a plan every node knows (which node is absent in which cycle).
 
 Every fault's window is in cycles (`at_s` / `duration_s` are converted with the period), so a
 lockstep run is a pure function of (config, seed), the stack equals `hil simulate`, and the record
@@ -23,10 +25,10 @@ import numpy as np
 from hil.bus.codec import Codec, FrameError
 from hil.config import RunConfig
 from hil.errors import ConfigError
-from hil.faults import timing
+from hil.faults import nodes, timing
 
 # kind -> the module that checks and records it.
-FAMILIES: dict[str, ModuleType] = {kind: mod for mod in (timing,) for kind in mod.KINDS}
+FAMILIES: dict[str, ModuleType] = {kind: mod for mod in (timing, nodes) for kind in mod.KINDS}
 
 
 def check_frame_name(key: str, name: str, codec: Codec) -> None:

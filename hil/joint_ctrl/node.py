@@ -19,9 +19,10 @@ from hil.arm.model import ArmModel
 from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import commanded_acceleration, parse_scheme
+from hil.faults.nodes import node_plan
 from hil.node import NEVER, Frame, NodeBase, unwrap16
 
-EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE = 0, 1, 2
+EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE, EMCY_SYNC_LOST = 0, 1, 2, 32
 MAILBOX_RETRY_S = 0.0002
 
 
@@ -78,6 +79,15 @@ class JointCtrl(NodeBase):
         self.watchdog = cfg.safety.watchdog_cycles
         self.safe_kind = cfg.safety.safe_state
         self.safe = False  # latched once the watchdog fired
+        # The SYNC watchdog (realtime: lockstep has no cycle without SYNC): no SYNC for as many periods
+        # as the torque watchdog's cycles, and the controller holds its safe state on its own clock.
+        self.sync_limit_s = self.watchdog * self.T
+        self.sync_lost = False
+        self.own_due = NEVER
+        # Node faults (lockstep plan): a coprocessor away sends no torque; a slow fault holds frames.
+        self.plan = node_plan(cfg, n_cycles)
+        self.dyn_away = self.plan.ever_away("dynamics") and not self.realtime
+        self.slow = any(sl.node == self.name for sl in self.plan.slows) and self.realtime
         self.safe_cycle = -1
         self.q_hold = 0.0
         self.u = 0.0
@@ -128,6 +138,7 @@ class JointCtrl(NodeBase):
 
     def _on_sync(self, k: int, now: float) -> list[Frame]:
         self.sync_cycle, self.sync_time = k, now
+        self.sync_lost, self.own_due = False, NEVER
         return self._try_compute(now) + self.periodic_heartbeat(k)
 
     def cycle_timer(self) -> float:
@@ -135,14 +146,20 @@ class JointCtrl(NodeBase):
         mailbox again, while SYNC and the count are in but the setpoint is not (frames of two groups
         are not ordered strictly: the kernel may deliver a setpoint after the next SYNC)."""
         if self.realtime:
-            return self.sync_time + self.deadline_s if self.waiting else NEVER
+            t = self.sync_time + self.deadline_s if self.waiting else NEVER
+            if self.state == "RUN" and self.sync_cycle >= 0:
+                t = min(t, self.own_due if self.sync_lost else self.sync_time + self.sync_limit_s)
+            return t
         return self.retry_due
 
     def on_cycle_timer(self, now: float) -> list[Frame]:
         if self.realtime:
+            out: list[Frame] = []
             if self.waiting and now - self.sync_time >= self.deadline_s:
-                return self._apply_miss(self.cycle)
-            return []
+                out = self._apply_miss(self.cycle)
+            if self.state == "RUN" and self.sync_cycle >= 0 and now - self.sync_time >= self.sync_limit_s:
+                out += self._no_sync(now)
+            return out
         self.retry_due = NEVER  # the shell has just read the mailboxes
         return self._try_compute(now)
 
@@ -151,6 +168,24 @@ class JointCtrl(NodeBase):
         if self.enc_cycle < 0:
             return []
         return super().boot()
+
+    def _no_sync(self, now: float) -> list[Frame]:
+        """Realtime: no SYNC for `sync_limit_s`. The safe state, latched and said once (EMCY 32), then
+        written every period on the controller's own clock, with the cycles it counts itself."""
+        if self.sync_lost and now < self.own_due:
+            return []
+        k = self.sync_cycle + int((now - self.sync_time) / self.T)
+        q = encoder_angle(self.enc, self.cpr)
+        out: list[Frame] = []
+        if not self.sync_lost:
+            self.sync_lost = True
+            self.own_due = now
+            if not self.safe:
+                self.safe, self.safe_cycle, self.q_hold = True, self.sync_cycle, q
+                out.append(self.emcy(EMCY_SYNC_LOST, k, self.j + 1, min(k - self.sync_cycle, 255)))
+        self.own_due += self.T
+        out.append(self._write_dac(k, self._safe_code(q)))
+        return out
 
     # -- the cycle ------------------------------------------------------------
     def _try_compute(self, now: float) -> list[Frame]:
@@ -163,6 +198,8 @@ class JointCtrl(NodeBase):
         if self.sp_cycle[r] != k and not self.realtime:
             self.retry_due = now + MAILBOX_RETRY_S
             return []
+        if self.rejoined_at is not None and max(self.sp_cycle) < 0:
+            return []  # restarted in realtime: no setpoint yet to follow
         t0 = time.perf_counter()
         fresh = self.enc_cycle == k
         if not fresh:
@@ -193,9 +230,14 @@ class JointCtrl(NodeBase):
             out.append(self._write_dac(k, self._safe_code(q)))
         elif self.scheme.uses_dynamics:
             self.waiting = True
+            if self.dyn_away and self.plan.away("dynamics", k):
+                # Lockstep: the coprocessor is away this cycle, so no torque comes; its deadline passes.
+                out += self._apply_miss(k)
         else:
             out.append(self._write_dac(k, self._ijc_code()))
         self.timing.record(k, (now - self.sync_time) * 1e6, (time.perf_counter() - t0) * 1e6)
+        if self.slow:
+            self.send_delay_s = self.plan.slow_us(self.name, k) * 1e-6  # realtime: the compute took longer
         return out
 
     def _ijc_code(self) -> float:
@@ -203,6 +245,7 @@ class JointCtrl(NodeBase):
 
     def _write_dac(self, k: int, code: float) -> Frame:
         self.last_code = code
+        self.last_done = k
         if 0 <= k < self.n_cycles:
             self.tr["code"][k] = code
         return self._Dac(cycle=k & 0xFFFF, code=code)

@@ -13,6 +13,7 @@ import numpy as np
 from hil.arm.model import ArmModel
 from hil.bus.codec import Codec
 from hil.config import RunConfig
+from hil.faults.nodes import node_plan
 from hil.node import Frame, NodeBase, unwrap16
 from hil.plant.model import Plant
 
@@ -30,6 +31,11 @@ class PlantNode(NodeBase):
         self.n_have = 0
         self.cycle = 0  # the cycle whose DAC codes are being collected
         self.hb_every = cfg.timing.heartbeat_cycles
+        # Node faults (lockstep plan): a joint controller away writes no DAC code; its DAC holds the
+        # last one (a DAC latches its code), and the cycle steps on the others'.
+        self.plan = node_plan(cfg, n_cycles)
+        self.away = [f"joint_{j}" for j in range(1, n + 1)] if (
+            self.plan.any_away and cfg.run.mode == "lockstep") else []
         self.tr = {
             "q_true": np.full((n_cycles + 1, n), np.nan),
             "qd_true": np.full((n_cycles + 1, n), np.nan),
@@ -71,9 +77,12 @@ class PlantNode(NodeBase):
         if not self.have[j]:
             self.have[j] = True
             self.n_have += 1
-        if self.n_have == self.n:
+        if self.n_have == self.n or (self.away and self.n_have == self.n - self._n_away(self.cycle)):
             out += self._step(now)
         return out
+
+    def _n_away(self, k: int) -> int:
+        return sum(1 for j, role in enumerate(self.away) if self.plan.away(role, k) and not self.have[j])
 
     def _step(self, now: float) -> list[Frame]:
         t0 = time.perf_counter()
@@ -84,6 +93,7 @@ class PlantNode(NodeBase):
         self.have = [False] * self.n
         self.n_have = 0
         self.cycle = k + 1
+        self.last_done = k
         self._record_state(k + 1)
         out = self._encoders(k + 1)
         self.timing.record(k, 0.0, (time.perf_counter() - t0) * 1e6)

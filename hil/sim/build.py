@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 from hil.arm.model import ArmModel, load_arm
 from hil.bus.codec import Codec, default_codec
 from hil.bus.timeline import Timeline
@@ -67,8 +69,14 @@ def make_timeline(cfg: RunConfig, n: int, codec: Codec, n_cycles: int) -> Timeli
 
     on_ctrl = ["supervisor", "dynamics", *(f"joint_{j}" for j in range(1, n + 1))]
     babble, slow = timeline_faults(cfg, codec, n_cycles)
-    return Timeline.from_config(codec, cfg.bus.ctrl, n, cfg.timing.joint_compute_us, cfg.run.period_s,
-                                cfg.timing.heartbeat_cycles, {r: NODE_IDS[r] for r in on_ctrl}, babble, slow)
+    tl = Timeline.from_config(codec, cfg.bus.ctrl, n, cfg.timing.joint_compute_us, cfg.run.period_s,
+                              cfg.timing.heartbeat_cycles, {r: NODE_IDS[r] for r in on_ctrl}, babble, slow)
+    from hil.faults.nodes import node_plan
+
+    plan = node_plan(cfg, n_cycles)
+    if any(s.node.startswith("joint_") for s in plan.slows):  # slow joint controllers: their states later
+        tl = replace(tl, joint_slow=lambda k, j: plan.slow_us(f"joint_{j}", k))
+    return tl
 
 
 def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec: Codec | None = None) -> NodeBase:

@@ -3,22 +3,29 @@
 Frames are delivered in the order they are sent (FIFO), each to every node that
 takes it, after a round trip through the DBC encoding, exactly as the processes
 exchange them. With `sim.wire = "ideal"` the round trip is skipped.
+
+Node faults (`hil.faults.nodes`): each faulted node's frames pass its `Gate`, as in its shell; a node
+that crashes is dropped once it has finished its last cycle, and a restarted one is built afresh
+(`respawn`) and rejoins, as the launcher starts its row again.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 
 from hil.bus.codec import Codec, FrameError
 from hil.bus.load import BusLoad
 from hil.bus.settings import BusSettings
+from hil.faults.nodes import Gate, NodePlan
 from hil.node import Frame, Handler, NodeBase
 from hil.supervisor.node import Supervisor
 
 
 class LocalEngine:
     def __init__(self, supervisor: Supervisor, nodes: list[NodeBase], codec: Codec | None,
-                 period_s: float, buses: dict[str, BusSettings]) -> None:
+                 period_s: float, buses: dict[str, BusSettings], plan: NodePlan | None = None,
+                 respawn: Callable[[str], NodeBase] | None = None) -> None:
         self.sup = supervisor
         self.nodes = [supervisor, *nodes]
         self.codec = codec
@@ -27,6 +34,13 @@ class LocalEngine:
         for node in self.nodes:
             for name, handler in node.handlers.items():
                 self.route.setdefault(name, []).append((node, handler))
+        self.plan, self.respawn = plan, respawn
+        self.gates: dict[str, Gate] = {}
+        self.retired: dict[str, list[NodeBase]] = {}  # crashed nodes, by role (their traces up to the crash)
+        if plan is not None:
+            for node in nodes:
+                if plan.own(node.name):
+                    self.gates[node.name] = Gate(plan, node.name, node)
         self.load = {b: BusLoad(s.bitrate, s.data_bitrate, period_s) for b, s in buses.items()} if codec else {}
         self.frames = 0
         self.unsendable = 0
@@ -81,7 +95,34 @@ class LocalEngine:
                 f = codec.unpack(f.ID, data)
             now = max(self.sup.cycle, 0) * self.period
             for node, handler in self.route.get(name, ()):
-                if node is not sender:
+                if node is sender:
+                    continue
+                gate = self.gates.get(node.name)
+                if gate is None:
                     self._send(q, node, handler(f, now))
+                    continue
+                if gate.node is not node or gate.dead or not gate.inbound(f):
+                    continue  # crashed (or replaced), or away in this cycle
+                self._send(q, node, gate.outbound(handler(f, now)))
+                if gate.should_die():
+                    self._crash(q, node)
             if one:
                 return
+
+    def _crash(self, q: deque, node: NodeBase) -> None:
+        """A lockstep crash: the node is gone; a restarted one comes up afresh and says so."""
+        assert self.plan is not None
+        role = node.name
+        self.gates[role].dead = True
+        self.retired.setdefault(role, []).append(node)
+        rejoin = self.plan.rejoin_cycle(role)
+        if rejoin is None or self.respawn is None:
+            return
+        fresh = self.respawn(role)
+        gate = Gate(self.plan, role, fresh)
+        gate.kill_at = None  # the fresh process is not killed again
+        self.gates[role] = gate
+        for name, routes in self.route.items():
+            self.route[name] = [(fresh, fresh.handlers[name]) if n is node else (n, h) for n, h in routes]
+        self.nodes = [fresh if n is node else n for n in self.nodes]
+        self._send(q, fresh, gate.outbound(fresh.rejoin(rejoin)))

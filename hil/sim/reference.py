@@ -10,6 +10,7 @@ from hil.bus.codec import default_codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
 from hil.faults import fault_record
+from hil.faults.nodes import combine_traces, node_plan
 from hil.sim import trace
 from hil.sim.build import build_node, load_run, node_names
 from hil.sim.engine import LocalEngine
@@ -58,9 +59,18 @@ def simulate(cfg: RunConfig) -> Trace:
     sup = nodes["supervisor"]
     assert isinstance(sup, Supervisor)
     buses = {"ctrl": cfg.bus.ctrl, "wiring": cfg.bus.wiring}
-    eng = LocalEngine(sup, [nodes[r] for r in names[1:]], codec, cfg.run.period_s, buses)
+    plan = node_plan(cfg, traj.n_steps)
+    eng = LocalEngine(sup, [nodes[r] for r in names[1:]], codec, cfg.run.period_s, buses, plan,
+                      respawn=lambda r: build_node(r, cfg, arm, traj, codec or default_codec()))
     eng.run()
-    arrays = trace.merge([nodes[r].traces() for r in names])
+    nodes.update({n.name: n for n in eng.nodes})  # a restarted node: the fresh one
+    parts = []
+    for r in names:
+        tr = nodes[r].traces()
+        for old in reversed(eng.retired.get(r, [])):
+            tr = combine_traces(old.traces(), tr) if old is not nodes[r] else tr
+        parts.append(tr)
+    arrays = trace.merge(parts)
     load = {b: {"mean": ld.mean, "p99": ld.p99, "max": ld.max, "bitrate": buses[b].bitrate,
                 "data_bitrate": buses[b].data_bitrate if buses[b].fd else None} for b, ld in eng.load.items()}
     return Trace(cfg, arrays, {r: {**nodes[r].stats(), **nodes[r].report()} for r in names}, load, sup.events)

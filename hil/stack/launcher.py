@@ -11,6 +11,14 @@ writes its own traces on SIGTERM, the bus tap's logs are flushed frame by frame.
 
 Exit status: 0 the run completed; 1 a node died; 3 the stack did not start;
 130 interrupted.
+
+Node faults (`hil.faults.nodes`): in realtime the launcher SIGKILLs (`crash`, `restart`), SIGSTOPs and
+SIGCONTs (`hang`) a node on the wall clock from the run's start; in lockstep a crashing node kills
+itself at its cycle. A `restart` row is started again (after its delay in realtime, at once in
+lockstep, where the supervisor holds the cycle before its rejoin until it is up). A node that dies
+unplanned is the supervisor's to handle first (the others reach their safe state, the supervisor
+stops the run); the launcher stops the stack itself once `timing.heartbeat_timeout_s` plus a grace
+has passed without that, and the exit status and the summary name the node.
 """
 
 from __future__ import annotations
@@ -53,7 +61,8 @@ def _die_with_parent() -> None:
         pass
 
 
-def _child(proc: Process, cfg: RunConfig, out: Path, started: object, ready: object) -> None:
+def _child(proc: Process, cfg: RunConfig, out: Path, started: object, ready: object,
+           rejoin: int | None = None) -> None:
     """A forked row of the process table: its log, its scheduling, then the node or the tap."""
     _die_with_parent()
     # What `ps` and `top` show for this process: its role and run, not the launcher's command line.
@@ -61,7 +70,9 @@ def _child(proc: Process, cfg: RunConfig, out: Path, started: object, ready: obj
     os.environ["HIL_LAUNCHED"] = "1"
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher alone answers Ctrl-C
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    fd = os.open(out / "logs" / f"{proc.name}.log", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    # A restarted row appends to the log of the process it replaces.
+    fd = os.open(out / "logs" / f"{proc.name}.log", os.O_WRONLY | os.O_CREAT | (os.O_APPEND if rejoin is not None
+                 else os.O_TRUNC), 0o644)
     os.dup2(fd, 1)
     os.dup2(fd, 2)
     os.close(fd)
@@ -84,7 +95,7 @@ def _child(proc: Process, cfg: RunConfig, out: Path, started: object, ready: obj
     else:
         from hil.stack.shell import run_node
 
-        rc = run_node(proc.name, cfg, out, sched)
+        rc = run_node(proc.name, cfg, out, sched, rejoin=rejoin)
     sys.stdout.flush()
     sys.stderr.flush()
     sys.exit(rc)
@@ -110,6 +121,20 @@ class Stack:
         self.started = self.ctx.Event()
         self.t_start: float | None = None
         self.skip: set[str] = set()  # rows of the process table not started (the monitor when not recording)
+        # Node faults: the plan, what the launcher does on the wall clock (realtime), what it did.
+        from hil.faults.nodes import node_plan
+        from hil.sim.build import load_run
+
+        _, _, traj = load_run(cfg)
+        self.plan = node_plan(load_run(cfg)[0], traj.n_steps)
+        self.schedule = _fault_schedule(cfg, self.plan) if cfg.run.mode == "realtime" else []
+        self.events: list[dict] = []  # the launcher's: injections, deaths, restarts
+        self.expected: set[str] = set()  # nodes whose death the plan causes (not a failure)
+        self.handled: set[int] = set()  # pids of dead processes already dealt with
+        self.replaced: dict[str, list[int | None]] = {}  # role -> exit codes of the processes it replaced
+        self.unplanned: tuple[str, int, float] | None = None  # (node, exit status, when) of a node lost
+        if cfg.run.mode == "lockstep":
+            self.expected = {a.node for a in self.plan.absences if a.kind in ("crash", "restart")}
 
     def start(self) -> None:
         dump_config(self.cfg, self.out / "config.json")
@@ -130,31 +155,92 @@ class Stack:
                     if child.exitcode is not None or time.monotonic() > t_give_up:
                         raise StartError(f"{p.name} did not start listening; see logs/{p.name}.log")
 
+    def event(self, kind: str, text: str, **extra: object) -> None:
+        t = None if self.t_start is None else time.monotonic() - self.t_start
+        self.events.append({"kind": kind, "text": text, "wall_s": t, "by": "launcher", **extra})
+
     def wait(self) -> tuple[int, str]:
         """Until the supervisor ends the run, or something fails. A node lost before the
         supervisor's START is on the bus is a failed start."""
         sup = self.procs["supervisor"]
         while True:
+            now = time.monotonic()
             if self.t_start is None and self.started.is_set():
-                self.t_start = time.monotonic()
-            for name, proc in self.procs.items():
+                self.t_start = now
+            if self.schedule and self.t_start is not None:
+                self._inject(now - self.t_start)
+            for name, proc in list(self.procs.items()):
                 rc = proc.exitcode
                 if rc is None or name == "monitor":  # the Rerun monitor never takes the run down
                     continue
                 if name == "supervisor":
+                    lost = "" if self.unplanned is None else (
+                        f"{self.unplanned[0]} died (exit status {self.unplanned[1]}); ")
                     if rc == 0:
-                        return EXIT_OK, "run complete"
+                        return (EXIT_OK, "run complete") if not lost else (EXIT_NODE_DIED, lost + "run complete")
                     if rc == 3:
                         return EXIT_START_FAILED, "supervisor: the stack did not start (see logs/supervisor.log)"
                     if rc == 1:
-                        return EXIT_NODE_DIED, "supervisor stopped the run on a fault (see events in summary.json)"
+                        return EXIT_NODE_DIED, f"{lost}supervisor stopped the run on a fault (see events in " \
+                                               "summary.json)"
                     return EXIT_NODE_DIED, f"supervisor exited with status {rc}"
-                if sup.exitcode is None and rc != 0:
+                if proc.pid in self.handled or sup.exitcode is not None:
+                    continue
+                if name in self.expected and rc == -signal.SIGKILL:
+                    self.handled.add(proc.pid)  # type: ignore[arg-type]
+                    self._planned_death(name, rc)
+                    continue
+                if rc != 0:
                     if not self.started.is_set():
                         return EXIT_START_FAILED, f"{name} died before the run started (exit status {rc}); " \
                                                   f"see logs/{name}.log"
-                    return EXIT_NODE_DIED, f"{name} died (exit status {rc}); see logs/{name}.log"
+                    self.handled.add(proc.pid)  # type: ignore[arg-type]
+                    if self.unplanned is None:
+                        # The supervisor's to handle first: the others reach their safe state, it stops the run.
+                        self.unplanned = (name, rc, now)
+                        self.event("node", f"{name} died (exit status {rc})", node=name, exit_status=rc)
+            if self.unplanned is not None and now - self.unplanned[2] > self.cfg.timing.heartbeat_timeout_s + GRACE_S:
+                name, rc, _ = self.unplanned
+                return EXIT_NODE_DIED, f"{name} died (exit status {rc}); the supervisor did not stop the run in " \
+                                       f"{self.cfg.timing.heartbeat_timeout_s + GRACE_S:g} s; see logs/{name}.log"
             time.sleep(0.02)
+
+    def _planned_death(self, name: str, rc: int) -> None:
+        """A node the fault plan killed: gone for good (`crash`), or started again (`restart`)."""
+        self.event("fault", f"{name} killed by its fault (exit status {rc})", node=name, exit_status=rc)
+        rejoin = self.plan.rejoin_cycle(name)
+        if rejoin is not None and self.cfg.run.mode == "lockstep":
+            self.restart(name, rejoin)
+
+    def restart(self, name: str, rejoin: int) -> None:
+        """Start a row of the process table again (a `restart`): it rejoins the run."""
+        old = self.procs[name]
+        self.replaced.setdefault(name, []).append(old.exitcode)
+        p = next(p for p in PROCESSES if p.name == name)
+        child = self.ctx.Process(target=_child, name=p.name, args=(p, self.cfg, self.out, self.started,
+                                                                     self.ctx.Event(), rejoin), daemon=False)
+        child.start()
+        self.procs[name] = child
+        self.event("fault", f"{name} restarted (pid {child.pid})", node=name, rejoin_cycle=rejoin)
+
+    def _inject(self, t: float) -> None:
+        """Realtime: the node faults due by now on the wall clock (from the run's start)."""
+        while self.schedule and self.schedule[0][0] <= t:
+            _, action, name = self.schedule.pop(0)
+            proc = self.procs.get(name)
+            if proc is None or (proc.exitcode is not None and action != "start"):
+                continue
+            if action == "start":
+                self.restart(name, -1)
+                continue
+            sig = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}[action]
+            if action == "kill":
+                self.expected.add(name)
+            try:
+                os.kill(proc.pid, sig)  # type: ignore[arg-type]
+            except ProcessLookupError:
+                continue
+            self.event("fault", f"{name}: {sig.name} at {t:.3f} s", node=name, signal=sig.name)
 
     def reap(self) -> dict[str, int | None]:
         """Let the nodes finish after SHUTDOWN, then SIGTERM, then SIGKILL; the tap last, once
@@ -180,6 +266,28 @@ class Stack:
 
 class StartError(RuntimeError):
     pass
+
+
+def _fault_schedule(cfg: RunConfig, plan: object) -> list[tuple[float, str, str]]:
+    """Realtime: (seconds after the run's start, kill | stop | cont | start, node), in time order."""
+    from hil.config import CrashFault, HangFault, RestartFault
+
+    T, out = cfg.run.period_s, []
+    n = plan.n_cycles  # type: ignore[attr-defined]
+    for f in cfg.faults:
+        if not isinstance(f, CrashFault | HangFault | RestartFault):
+            continue
+        first, last = f.window(T, n)
+        if isinstance(f, HangFault):
+            out.append((first * T, "stop", f.node))
+            if last < n - 1:
+                out.append(((last + 1) * T, "cont", f.node))
+            continue
+        out.append((first * T, "kill", f.node))
+        if isinstance(f, RestartFault):
+            delay = f.delay_s if f.delay_s is not None else (f.delay_cycles or 0) * T
+            out.append((first * T + delay, "start", f.node))
+    return sorted(out, key=lambda x: x[0])
 
 
 def collect(cfg: RunConfig, out: Path, pids: dict[str, int]) -> dict:
@@ -270,6 +378,12 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
     pids = {n: p.pid for n, p in stack.procs.items() if p.pid is not None}
     summary = collect(cfg, out, pids)
     summary["exit"] = {"status": rc, "reason": why, "node_exit_codes": codes}
+    if stack.unplanned is not None:
+        summary["exit"]["node"] = stack.unplanned[0]
+    if stack.replaced:
+        summary["exit"]["replaced_exit_codes"] = stack.replaced  # the processes a restart replaced
+    # The launcher's own record (faults it injected, nodes that died, rows started again).
+    summary["events"] = [*summary.get("events", []), *stack.events]
     # Complete: the run ended normally and every node's record is in.
     summary["complete"] = bool(summary.get("complete")) and rc == EXIT_OK and not any(
         n.get("missing") for n in [*summary["nodes"], summary["bus_tap"]])

@@ -14,6 +14,10 @@ declarations:
   frame as a wake-up, `time.sleep` (clock_nanosleep); `spin_s` before a punctual
   timer it spins.
 * `send_delay_s`: frames a handler wants held for a modeled compute time (realtime).
+* node faults (`hil.faults.nodes`): the node's `Gate` drops what it sends and receives while it is
+  away by the plan (bus-off; in lockstep a hang, a crash), and for a lockstep crash the shell writes
+  the node's record and SIGKILLs its own process once the node has finished its last cycle. A
+  restarted row (`rejoin`) sends the node's boot-up heartbeat and joins the run.
 
 Exit codes: the node's `exit_code` once it is done (0 after a normal SHUTDOWN, 1 if
 the supervisor stopped the run on a fault, 3 if the run never started), 143 on SIGTERM.
@@ -40,6 +44,7 @@ from hil.bus.codec import Codec, FrameError, default_codec
 from hil.bus.open import open_bus
 from hil.bus.udp_loopback import ACCEPT_NONE, accept_ids
 from hil.config import RunConfig
+from hil.faults.nodes import Gate, combine_traces, node_plan
 from hil.node import Frame, Handler, NodeBase, percentiles
 from hil.sim.build import build_node, load_run
 
@@ -73,7 +78,7 @@ def _on_signal(signum: int, frame: object) -> None:
 
 class Shell:
     def __init__(self, role: str, cfg: RunConfig, out: Path | None, codec: Codec | None = None,
-                 sched: dict | None = None) -> None:
+                 sched: dict | None = None, rejoin: int | None = None) -> None:
         self.role = role
         cfg, arm, traj = load_run(cfg)
         self.cfg = cfg
@@ -102,6 +107,12 @@ class Shell:
         self.n_wakes = 0
         self.in_run = False
         self.cpu_run = 0.0  # CPU seconds while the node was in RUN
+        # Node faults on this node (None: none, nothing on the 2 ms path); a restarted row rejoins.
+        plan = node_plan(cfg, self.node.n_cycles)
+        self.gate: Gate | None = Gate(plan, role, self.node) if plan.own(role) else None
+        self.rejoin = rejoin
+        if self.gate is not None and rejoin is not None:
+            self.gate.kill_at = None  # the fresh process is not killed again
 
     # -- buses ------------------------------------------------------------------------------
     def open(self) -> None:
@@ -195,6 +206,9 @@ class Shell:
             self.bad_frames += 1
             self.node.timing.bad_frames += 1
             return
+        gate = self.gate
+        if gate is not None and not gate.inbound(f):
+            return  # away in this frame's cycle (by the plan): it never arrives
         # When the frame reached this node's socket, on the monotonic clock: the kernel's receive
         # timestamp (like a CAN controller's hardware timestamp), so deadlines are judged on
         # arrival, not on when this process got the CPU to look.
@@ -207,6 +221,10 @@ class Shell:
         node = self.node
         node.handled_at = now
         out = handler(f, arrival)
+        if gate is not None:
+            out = gate.outbound(out)
+            if gate.should_die():
+                self._die(out)
         if node.send_delay_s > 0.0:
             delay, node.send_delay_s = node.send_delay_s, 0.0
             if out and self.realtime:
@@ -214,6 +232,16 @@ class Shell:
                 return
         if out:
             self.send(out)
+
+    def _die(self, last: list[Frame]) -> None:
+        """A lockstep crash (`crash`, `restart`): the node's last frames out, its record written (the
+        emulator's record, not the node's memory), then SIGKILL, at the cycle the plan says."""
+        if last:
+            self.send(last)
+        print(f"hil node {self.role}: crashing at cycle {self.gate.kill_at} (fault plan): SIGKILL",  # type: ignore
+              file=sys.stderr, flush=True)
+        self.write()
+        os.kill(os.getpid(), signal.SIGKILL)
 
     def _poll_mailboxes(self) -> None:
         for recv, handlers in self.mailboxes:
@@ -262,7 +290,11 @@ class Shell:
             if node.next_timer() <= now:
                 if self.mailboxes:
                     self._poll_mailboxes()
-                out = node.on_timer(now)
+                if self.gate is not None:
+                    self.gate.timer()
+                    out = self.gate.outbound(node.on_timer(now))
+                else:
+                    out = node.on_timer(now)
                 if out:
                     self.send(out)
             self._track_state()
@@ -292,6 +324,11 @@ class Shell:
         try:
             self.open()
             self._prepare()
+            if self.rejoin is not None:
+                # A restarted row: in the run at once (lockstep: from the plan's cycle; realtime: the next).
+                up = self.node.rejoin(self.rejoin)
+                self.send(self.gate.outbound(up) if self.gate is not None else up)
+                self._track_state()
             rc = self.loop()
             failure = getattr(self.node, "failure", None)
             if failure:
@@ -311,6 +348,10 @@ class Shell:
         d = self.out / "nodes"
         d.mkdir(parents=True, exist_ok=True)
         tr = self.node.traces()
+        if tr and self.rejoin is not None and (d / f"{self.role}.npz").exists():
+            # Restarted in lockstep: the crashed process wrote its cycles before it died.
+            with np.load(d / f"{self.role}.npz") as z:
+                tr = combine_traces({k: z[k] for k in z.files}, tr)
         if tr:
             tmp = d / f"{self.role}.tmp.npz"
             np.savez(tmp, **tr)
@@ -355,7 +396,8 @@ def _cpu() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
-def run_node(role: str, cfg: RunConfig, out: Path | None, sched: dict | None = None) -> int:
+def run_node(role: str, cfg: RunConfig, out: Path | None, sched: dict | None = None,
+             rejoin: int | None = None) -> int:
     """One node in this process, on the configured buses, until it is done or stopped."""
     signal.signal(signal.SIGTERM, _on_signal)
     # Under the launcher a terminal's Ctrl-C reaches the whole process group; the launcher
@@ -372,7 +414,7 @@ def run_node(role: str, cfg: RunConfig, out: Path | None, sched: dict | None = N
         from hil.stack.sched import apply_scheduling
 
         sched = apply_scheduling(cfg, by_name(role))
-    return Shell(role, cfg, out, sched=sched).run()
+    return Shell(role, cfg, out, sched=sched, rejoin=rejoin).run()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,15 +21,19 @@ from hil.arm.drive import encoder_angle
 from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
-from hil.node import COMMANDS, IDLE_S, NEVER, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
+from hil.faults.nodes import EMCY_NODE_BACK, EMCY_NODE_LOST, node_plan
+from hil.node import COMMANDS, IDLE_S, NEVER, NODE_IDS, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
 from hil.trajectory import Trajectory
 
 SETPOINT_PHASE = 0.6  # realtime: setpoints go out at 60 % of the period, after the torques
 START_DELAY_S = 0.02  # realtime: cycle 0 starts this long after START, once every node has it
 STATS_WAIT_S = 2.0  # after the run: how long to wait for every node's STATS before SHUTDOWN
 STATS_POLL_S = 0.005
-EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state"}
+EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state",
+             32: "watchdog: no SYNC, safe state", 33: "back on the bus after bus-off",
+             34: "joint state missing: computed on its last one"}
 EMCY_SAFE_STATE = 2
+SAFE_STATE_CODES = frozenset({2, 32})  # a joint in its safe state (no torque, or no SYNC): e-stop
 MAX_EVENTS = 10_000
 
 
@@ -61,6 +65,19 @@ class Supervisor(NodeBase):
         self.events: list[dict] = []
         self.failure: str | None = None
         self.estop: tuple[int, str] | None = None  # lockstep: (the cycle to stop after, why)
+        # Node loss (docs/faults.md): the plan of node faults, what to do on a loss, who is lost.
+        self.plan = node_plan(cfg, traj.n_steps)
+        self.policy = cfg.safety.on_node_loss
+        self.pause_timeout = cfg.safety.pause_timeout_s
+        # Lockstep: each peer's heartbeats as the cycles they were due in (previous, latest), so that
+        # a heartbeat read a cycle late counts the same as one read on time.
+        self.hb_due = {p: [0, 0] for p in self.peers}
+        self.lost: dict[str, int] = {}  # peer -> the cycle its loss was found
+        self.rejoin_at = self.plan.rejoins()  # lockstep: cycle -> the restarted node that rejoins after it
+        self.booted: set[str] = set()  # boot-up heartbeats (a restarted node) not yet taken
+        self.held: int | None = None  # lockstep: the cycle whose release waits for a restarted node
+        self.paused_since: float | None = None  # realtime: the pause (on_node_loss = "pause")
+        self.lost_tr = np.zeros((traj.n_steps, len(self.peers)), dtype=np.int8)
         by_label = {dbc_label(p): p for p in self.peers}
         self.hb_names = {f"HEARTBEAT_{lbl}": p for lbl, p in by_label.items()}
         self.stats_names = {f"STATS_{lbl}": p for lbl, p in by_label.items()}
@@ -83,7 +100,9 @@ class Supervisor(NodeBase):
             self.handlers.update(dict.fromkeys(self.state_names, self.on_state))
             if self.uses_dynamics:
                 self.handlers["TORQUE_CMD"] = self.on_state
-                self.mailbox |= frozenset(self.state_names)
+                # A coprocessor that may be away (its node faults): the joint states wake it too.
+                if not self.plan.ever_away("dynamics"):
+                    self.mailbox |= frozenset(self.state_names)
         else:
             # Timed by its clock alone: the joint states only feed the following-error check.
             self.handlers.update(dict.fromkeys(self.state_names, self.on_state))
@@ -151,6 +170,13 @@ class Supervisor(NodeBase):
         self.cycle = k
         self.seen[:] = False
         self.seen[self.n] = not self.uses_dynamics
+        if self.plan.any_away and not self.realtime:
+            # The nodes away in this cycle send nothing: the barrier does not wait for them.
+            for j in range(self.n):
+                if self.plan.away(f"joint_{j + 1}", k):
+                    self.seen[j] = True
+            if self.plan.away("dynamics", k):
+                self.seen[self.n] = True
         out: list[Frame] = [self._Sync(cycle=k), *self.periodic_heartbeat(k)]
         if self.realtime:
             self.setpoints_due = k + 1
@@ -180,7 +206,7 @@ class Supervisor(NodeBase):
         t = self.watch_due
         if self.finished:
             return t
-        if self.realtime:
+        if self.realtime and self.paused_since is None:
             t = min(t, self.t0 + (self.cycle + 1) * self.T)
             if self.setpoints_due >= 0:
                 t = min(t, self.t0 + (self.cycle + SETPOINT_PHASE) * self.T)
@@ -194,7 +220,7 @@ class Supervisor(NodeBase):
             self.watch_due = now + STATS_POLL_S
             return []
         out: list[Frame] = []
-        if self.realtime:
+        if self.realtime and self.paused_since is None:
             if self.setpoints_due >= 0 and now >= self.t0 + (self.cycle + SETPOINT_PHASE) * self.T:
                 out += self._setpoints(self.setpoints_due)
                 self.setpoints_due = -1
@@ -209,9 +235,15 @@ class Supervisor(NodeBase):
             self.watch_due = now + IDLE_S
             if self.realtime:
                 for p, seen in self.peer_seen.items():
-                    if now - seen > self.hb_timeout:
+                    if p not in self.lost and now - seen > self.hb_timeout:
                         self.event(now, "fault", f"{p}: heartbeat lost for {now - seen:.2f} s")
-                        return out + self.stop(now, reason=f"{p} lost")
+                        out += self._lost(p, now)
+                        if self.finished:
+                            return out
+                if self.paused_since is not None and now - self.paused_since > self.pause_timeout:
+                    self.event(now, "fault", f"paused for {now - self.paused_since:.1f} s "
+                                             f"(safety.pause_timeout_s): {sorted(self.lost)} not back")
+                    return out + self.stop(now, reason="pause timed out")
             elif now - self.t_progress > self.stall_timeout:
                 self.event(now, "fault", f"stalled: no cycle completed for {now - self.t_progress:.1f} s "
                                          f"(timing.stall_timeout_s) at cycle {self.cycle}")
@@ -219,13 +251,83 @@ class Supervisor(NodeBase):
         return out
 
     def _heartbeats_lost(self, now: float) -> list[Frame]:
-        """Lockstep, at each release: a peer whose last heartbeat is too many cycles old is lost."""
-        for p, seen in self.peer_seen_cycle.items():
-            if self.cycle - seen > self.hb_timeout_cycles:
-                self.event(now, "fault", f"{p}: heartbeat lost for {self.cycle - seen} cycles "
-                                         f"({(self.cycle - seen) * self.T:.2f} s of run time)")
-                return self.stop(now, reason=f"{p} lost")
-        return []
+        """Lockstep, at the end of each cycle s: a peer whose last heartbeat due before s is too many
+        cycles old is lost (those due before s are in, whatever order the buses delivered them in)."""
+        s, out = self.cycle, []
+        for i, p in enumerate(self.peers):
+            if p not in self.peer_seen_cycle:
+                continue
+            prev, last = self.hb_due[p]
+            seen = last if last < s else prev
+            gone = s - seen > self.hb_timeout_cycles
+            if p in self.lost:
+                if gone:
+                    self.lost_tr[s, i] = 1
+                else:
+                    out += self._back(p, now, f"{p}: heartbeat back")
+                continue
+            if gone:
+                self.lost_tr[s, i] = 1
+                self.event(now, "fault", f"{p}: heartbeat lost for {s - seen} cycles "
+                                         f"({(s - seen) * self.T:.2f} s of run time)")
+                out += self._lost(p, now)
+                if self.finished:
+                    return out
+        return out
+
+    def _lost(self, p: str, now: float) -> list[Frame]:
+        """A peer found lost: say so on the bus (EMCY), then what `safety.on_node_loss` says."""
+        self.lost[p] = self.cycle
+        out = [self.emcy(EMCY_NODE_LOST, max(self.cycle, 0), 0, NODE_IDS[p])]
+        if self.policy == "stop":
+            return out + self.stop(now, reason=f"{p} lost")
+        if self.policy == "pause":
+            if not self.realtime and not self.plan.comes_back(p):
+                self.event(now, "fault", f"{p} lost: a pause would wait for ever (it is not restarting)")
+                return out + self.stop(now, reason=f"{p} lost")
+            if self.realtime and self.paused_since is None:
+                self.paused_since = now
+            self.event(now, "run", f"{p} lost: paused until it is back")
+            return out
+        self.event(now, "run", f"{p} lost: continuing degraded")
+        return out
+
+    def _back(self, p: str, now: float, why: str) -> list[Frame]:
+        out: list[Frame] = []
+        if self.lost.pop(p, None) is not None:
+            self.event(now, "run", why)
+            out.append(self.emcy(EMCY_NODE_BACK, max(self.cycle, 0), 0, NODE_IDS[p]))
+        if self.realtime and self.paused_since is not None and not self.lost:
+            # Resume the schedule where it stopped: the next cycle one period from now.
+            self.event(now, "run", f"resumed after a pause of {now - self.paused_since:.2f} s")
+            self.t0 += now - self.paused_since
+            self.paused_since = None
+        return out
+
+    def _end_of_cycle(self, now: float) -> list[Frame]:
+        """Lockstep, cycle complete: the heartbeat watch, then the next release, held while the node
+        that rejoins after it (a restart) is not up yet (its boot-up heartbeat)."""
+        out = self._heartbeats_lost(now)
+        if self.finished:
+            return out
+        nxt = self.cycle + 1
+        node = self.rejoin_at.get(nxt)
+        if node is not None and node not in self.booted:
+            self.held = nxt
+            return out
+        return out + self._resume(nxt, now)
+
+    def _resume(self, nxt: int, now: float) -> list[Frame]:
+        out: list[Frame] = []
+        node = self.rejoin_at.get(nxt)
+        if node is not None:
+            self.booted.discard(node)
+            self.hb_due[node] = [self.cycle, self.cycle]
+            out += self._back(node, now, f"{node}: restarted, rejoins at cycle {nxt + 1}")
+            if not out:
+                self.event(now, "run", f"{node}: restarted, rejoins at cycle {nxt + 1}")
+        self.held = None
+        return out + self._release(nxt, now)
 
     # -- frames -----------------------------------------------------------------
     def on_state(self, f: Frame, now: float) -> list[Frame]:
@@ -255,8 +357,7 @@ class Supervisor(NodeBase):
             return self.stop(now)
         if self.estop is not None and self.cycle >= self.estop[0]:
             return self.stop(now, reason=self.estop[1])
-        lost = self._heartbeats_lost(now)
-        return lost or self._release(self.cycle + 1, now)
+        return self._end_of_cycle(now)
 
     def on_heartbeat(self, f: Frame, now: float) -> list[Frame]:
         peer = self.hb_names[f.NAME]
@@ -266,6 +367,20 @@ class Supervisor(NodeBase):
         self.peer_state[peer] = st
         self.peer_seen[peer] = now
         self.peer_seen_cycle[peer] = max(self.cycle, 0)
+        if self.state != "RUN" or self.finished:
+            return []
+        if self.realtime:
+            return self._back(peer, now, f"{peer}: heartbeat back ({st})") if peer in self.lost else []
+        if st == "BOOT":
+            # A restarted node is up: the held release may go (its heartbeats count from there).
+            self.booted.add(peer)
+            if self.held is not None and self.rejoin_at.get(self.held) == peer:
+                return self._resume(self.held, now)
+            return []
+        s = max(self.cycle, 0)
+        due = max(0, s - (s + NODE_IDS[peer]) % self.hb_every)
+        if due > self.hb_due[peer][1]:
+            self.hb_due[peer] = [self.hb_due[peer][1], due]
         return []
 
     def on_stats(self, f: Frame, now: float) -> list[Frame]:
@@ -278,7 +393,7 @@ class Supervisor(NodeBase):
         if len(self.events) < MAX_EVENTS:
             self.events.append({"cycle": f.cycle, "t": f.cycle * self.T, "wall": now, "kind": "emcy",
                                 "text": f"{peer}: {what}", "code": f.code, "joint": f.joint})
-        if f.code == EMCY_SAFE_STATE and self.state == "RUN" and not self.finished:
+        if f.code in SAFE_STATE_CODES and self.state == "RUN" and not self.finished:
             # A joint in its safe state no longer follows the trajectory: stop the run (e-stop). In
             # lockstep at the end of the cycle after the EMCY's, whenever this process happens to read
             # it, so that the stack stops where the reference does; in realtime at once.
@@ -298,4 +413,5 @@ class Supervisor(NodeBase):
 
     def traces(self) -> dict[str, np.ndarray]:
         tr = self.traj
-        return {"t": np.asarray(tr.t), "q_d": np.asarray(tr.q), "qd_d": np.asarray(tr.qd), "qdd_d": np.asarray(tr.qdd)}
+        return {"t": np.asarray(tr.t), "q_d": np.asarray(tr.q), "qd_d": np.asarray(tr.qd), "qdd_d": np.asarray(tr.qdd),
+                "node_lost": self.lost_tr}
