@@ -1,0 +1,147 @@
+"""Node and bus-off faults in the stack, lockstep and seeded: one test per kind (docs/faults.md).
+
+Each runs `hil run` on a 0.3 s step (151 cycles) with the fault at cycle 40 and asserts: the fault
+happened (on the bus and in the traces), it was detected with its latency in cycles, the reaction, and
+nothing recorded was lost (the traces equal `hil simulate`'s under the same fault bit for bit, the
+summary is complete up to the stop, the bus logs read back with the DBC).
+"""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import run_diagnostics as _diag
+from test_stack import assert_equals_reference, assert_no_orphans, decoded, of
+
+from hil.config import load_config
+from hil.faults.nodes import node_plan
+
+pytestmark = pytest.mark.stack
+
+N = 151
+BASE = {"run.trajectory": "step", "trajectory.step_duration_s": 0.3, "timing.heartbeat_timeout_s": 0.1}
+
+
+def _run(stack_runner, tmp_path: Path, name: str, fault: dict, policy: str = "stop") -> tuple[int, dict, dict, dict]:
+    out = tmp_path / name
+    rc, s = stack_runner({**BASE, "safety.on_node_loss": policy, "faults": [{"at_cycle": 40, **fault}]}, out)
+    assert s is not None, _diag(out)
+    got = assert_equals_reference(out)  # the stack equals the reference under the same fault
+    assert_no_orphans(out)
+    (rec,) = s["faults"]
+    return rc, s, got, {"out": out, "rec": rec, "ctrl": decoded(out)["ctrl"]}
+
+
+def _cycles(rows: list, name: str) -> list[int]:
+    return [sig["cycle"] for _, sig in of(rows, name)]
+
+
+def _emcy(rows: list, node: str, code: int) -> list[dict]:
+    return [sig for _, sig in of(rows, f"EMCY_{node.upper()}") if sig["code"] == code]
+
+
+def test_crash_of_a_joint_controller(stack_runner, tmp_path: Path) -> None:
+    # joint_3 dies at cycle 40 (its shell SIGKILLs it once it has written its last DAC code, cycle 39).
+    # The coprocessor sees its state missing at once and computes on the last one (EMCY 34); the
+    # supervisor finds its heartbeat lost at cycle 88 (its last at 37, 0.1 s = 50 cycles, EMCY 35) and,
+    # on_node_loss = "stop", stops the run there.
+    rc, s, got, r = _run(stack_runner, tmp_path, "crash", {"kind": "crash", "node": "joint_3"})
+    rec, ctrl = r["rec"], r["ctrl"]
+    assert rc == 1 and s["exit"]["node_exit_codes"]["joint_3"] == -signal.SIGKILL, _diag(r["out"])
+    assert _cycles(ctrl, "JOINT_STATE_J3") == list(range(40))  # the fault happened
+    assert np.isfinite(got["u"][:40, 2]).all() and np.isnan(got["u"][40:, 2]).all()
+    assert got["state_missing"][40:89, 2].all() and not got["state_missing"][:40].any()
+    assert (rec["detected_cycle"], rec["detection_latency_cycles"]) == (40, 0)
+    assert rec["detected_by"].startswith("coprocessor")
+    assert [d["cycle"] for d in rec["detections"]] == [40, 88]
+    assert [(e["cycle"], e["joint"]) for e in _emcy(ctrl, "dynamics", 34)] == [(40, 3)]
+    assert [(e["cycle"], e["info"]) for e in _emcy(ctrl, "supervisor", 35)] == [(88, 13)]
+    assert rec["stopped_at_cycle"] == 88  # the reaction: the run stopped at the loss
+    ran = np.isfinite(got["u"]).any(axis=1)
+    assert ran[:89].all() and not ran[89:].any()  # the traces are complete up to the stop
+    assert _cycles(ctrl, "SYNC") == list(range(89))
+    faults = [e["text"] for e in s["events"] if e["kind"] == "fault"]
+    assert faults[0] == "joint_3: heartbeat lost for 51 cycles (0.10 s of run time)"
+    assert any(e.get("by") == "launcher" and "joint_3 killed" in e["text"] for e in s["events"])
+
+
+def test_hang_of_the_coprocessor(stack_runner, tmp_path: Path) -> None:
+    # The coprocessor goes silent for 20 cycles: every joint controller misses its torque at its
+    # deadline, applies its miss policy (hold) and says so (EMCY 1, then 0 when the torques are back);
+    # 20 cycles is less than the watchdog's 100 and the heartbeat timeout's 50, so the run goes on.
+    rc, s, got, r = _run(stack_runner, tmp_path, "hang", {"kind": "hang", "node": "dynamics", "cycles": 20})
+    rec, ctrl = r["rec"], r["ctrl"]
+    assert rc == 0 and s["complete"] is True, _diag(r["out"])
+    assert _cycles(ctrl, "TORQUE_CMD") == [*range(40), *range(60, N)]  # silent over 40..59
+    miss = got["miss"].astype(bool)
+    assert np.flatnonzero(miss.any(axis=1)).tolist() == list(range(40, 60)) and miss[40:60].all()
+    assert np.all(got["code"][40:60] == got["code"][39])  # hold: the last good torque
+    assert (rec["detected_cycle"], rec["detection_latency_cycles"], rec["back_cycle"]) == (40, 0, 60)
+    assert rec["safe_state_cycle"] is None and rec["stopped_at_cycle"] is None
+    for j in range(1, 7):
+        assert [(e["code"], e["cycle"], e["info"]) for e in of_emcy(ctrl, f"joint_{j}")] == [(1, 40, 0), (0, 60, 20)]
+
+
+def of_emcy(rows: list, node: str) -> list[dict]:
+    return [sig for _, sig in of(rows, f"EMCY_{node.upper()}")]
+
+
+def test_slow_joint_controller(stack_runner, tmp_path: Path) -> None:
+    # joint_4 takes 800 us longer in half the cycles 40..69 (seeded): its state goes out late, the
+    # coprocessor's torque passes the 1 ms deadline on the CAN timing model (1166 us instead of 689), and the
+    # joints miss.
+    fault = {"kind": "slow", "node": "joint_4", "cycles": 30, "extra_us": 800.0, "probability": 0.5}
+    rc, _, got, r = _run(stack_runner, tmp_path, "slow", fault)
+    rec = r["rec"]
+    assert rc == 0, _diag(r["out"])
+    cfg = load_config(r["out"] / "config.json")
+    slow = [k for k in range(N) if node_plan(cfg, N).slow_us("joint_4", k) > 0]
+    assert 5 < len(slow) < 25 and all(40 <= k < 70 for k in slow)
+    missed = np.flatnonzero(got["miss"].any(axis=1)).tolist()
+    assert missed == slow  # exactly the slow cycles missed
+    assert np.all(got["t_done_us"][slow] > 1000.0)
+    assert (rec["detected_cycle"], rec["detection_latency_cycles"]) == (slow[0], slow[0] - 40)
+    assert _cycles(r["ctrl"], "TORQUE_CMD") == list(range(N))  # late, never lost
+
+
+def test_restart_of_the_coprocessor(stack_runner, tmp_path: Path) -> None:
+    # SIGKILLed at cycle 40, started again by the launcher, it rejoins at cycle 50 (delay 10 cycles,
+    # on_node_loss = "continue"): ten torques missing, then the run completes.
+    rc, s, got, r = _run(stack_runner, tmp_path, "restart", {"kind": "restart", "node": "dynamics",
+                                                              "delay_cycles": 10}, policy="continue")
+    rec, ctrl = r["rec"], r["ctrl"]
+    assert rc == 0 and s["complete"] is True, _diag(r["out"])
+    assert s["exit"]["replaced_exit_codes"] == {"dynamics": [-signal.SIGKILL]}
+    assert s["exit"]["node_exit_codes"]["dynamics"] == 0  # the fresh process ended with the run
+    assert _cycles(ctrl, "TORQUE_CMD") == [*range(40), *range(50, N)]
+    assert np.flatnonzero(got["miss"].any(axis=1)).tolist() == list(range(40, 50))
+    assert (rec["detected_cycle"], rec["detection_latency_cycles"]) == (40, 0)
+    assert rec["rejoin_cycle"] == 50 and rec["back_cycle"] == 50
+    boot = [sig for _, sig in of(ctrl, "HEARTBEAT_DYNAMICS") if sig["state"] == 5]
+    assert len(boot) == 1  # the fresh process's boot-up message
+    texts = [e["text"] for e in s["events"]]
+    assert "dynamics: restarted, rejoins at cycle 50" in texts
+    assert any(t.startswith("dynamics restarted (pid") for t in texts)
+
+
+def test_bus_off_of_a_joint_controller(stack_runner, tmp_path: Path) -> None:
+    # joint_2 off the bus over cycles 40..99, plus its recovery (128 x 11 bits: one more cycle at
+    # 1 Mbit/s); on_node_loss = "continue". The coprocessor computes on its last state; the supervisor
+    # finds its heartbeat lost at 89 and back at 114 (its next heartbeat is due at 113); back on the bus
+    # at 101 it says so first (EMCY 33).
+    rc, s, got, r = _run(stack_runner, tmp_path, "bus_off", {"kind": "bus_off", "node": "joint_2", "cycles": 60},
+                         policy="continue")
+    rec, ctrl = r["rec"], r["ctrl"]
+    assert rc == 0 and s["complete"] is True, _diag(r["out"])
+    assert rec["last_cycle"] == 100 and rec["recovery_cycles"] == 1
+    assert _cycles(ctrl, "JOINT_STATE_J2") == [*range(40), *range(101, N)]
+    assert np.isnan(got["u"][40:101, 1]).all() and np.isfinite(got["u"][101:, 1]).all()
+    assert [d["cycle"] for d in rec["detections"]] == [40, 89]
+    assert rec["detection_latency_cycles"] == 0 and rec["back_cycle"] == 101
+    assert [(e["code"], e["cycle"]) for e in of_emcy(ctrl, "joint_2")] == [(33, 101)]
+    assert [(e["code"], e["cycle"]) for e in of_emcy(ctrl, "supervisor")] == [(35, 89), (36, 114)]
+    lost = got["node_lost"][:, 2]  # dynamics, joint_1, joint_2, ...
+    assert np.flatnonzero(lost).tolist() == list(range(89, 114))
