@@ -347,13 +347,31 @@ def signal_joint_mid_run(stack_runner, tmp_path: Path, name: str, over: dict, jo
 
 
 def test_killed_joint_controller_stops_the_stack_cleanly(stack_runner, tmp_path: Path) -> None:
-    rc, out, s = signal_joint_mid_run(stack_runner, tmp_path, "killed", {}, "joint_3", signal.SIGKILL)
+    # SIGKILL joint_3 mid-run in realtime. The coprocessor waits for its state in vain, so the other
+    # controllers get no torque: their watchdogs (20 cycles) take them to their safe state and say so
+    # (EMCY 2); the supervisor e-stops on that and ends the run; the launcher, which left the dead node
+    # to the supervisor first, stops the stack and names the node. A 10 ms period (8 ms deadline) so
+    # that this shared 2-core VM keeps its deadlines until the kill.
+    over = {"run.period_s": 0.01, "plant.substeps": 12, "timing.deadline_us": 8000.0, "safety.watchdog_cycles": 20}
+    rc, out, s = signal_joint_mid_run(stack_runner, tmp_path, "killed", over, "joint_3", signal.SIGKILL)
     assert rc == 1, _diag(out)
     assert s["exit"]["status"] == 1
-    assert "joint_3" in s["exit"]["reason"]
+    assert "joint_3" in s["exit"]["reason"] and s["exit"]["node"] == "joint_3"
     codes = s["exit"]["node_exit_codes"]
     assert codes["joint_3"] == -signal.SIGKILL
     assert all(c is not None for c in codes.values())  # every child was reaped
+    # The others reached their safe state, the supervisor stopped the run itself (within the launcher's
+    # timeout: it did not have to stop the stack) and they all took its SHUTDOWN.
+    assert codes["supervisor"] == 1 and all(codes[n] == 0 for n in NODES - {"joint_3", "supervisor"}), codes
+    nodes = node_stats(s)
+    last_j3 = int(np.flatnonzero(np.isfinite(trace.load(out / trace.TRACES_FILE)["u"][:, 2]))[-1]) \
+        if nodes["joint_3"].get("missing") is None else None
+    for j in sorted(set(JOINTS) - {"joint_3"}):
+        safe = nodes[j]["safe_state_cycle"]
+        assert safe is not None and (last_j3 is None or safe > last_j3), (j, safe, last_j3)
+    texts = [e["text"] for e in s["events"]]
+    assert any(t.endswith("safe state") and t.startswith("stop: joint_") for t in texts), texts[-10:]
+    assert "joint_3 died (exit status -9)" in texts  # the launcher's record
     assert s["complete"] is False and len(s["nodes"]) == 9  # killed: not a complete record
     assert (out / trace.TRACES_FILE).is_file()
     frames = decoded(out)  # the logs are complete, readable frames up to the end
