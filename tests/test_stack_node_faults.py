@@ -145,3 +145,31 @@ def test_bus_off_of_a_joint_controller(stack_runner, tmp_path: Path) -> None:
     assert [(e["code"], e["cycle"]) for e in of_emcy(ctrl, "supervisor")] == [(35, 89), (36, 114)]
     lost = got["node_lost"][:, 2]  # dynamics, joint_1, joint_2, ...
     assert np.flatnonzero(lost).tolist() == list(range(89, 114))
+
+
+def test_restart_of_a_joint_controller_in_realtime(stack_runner, tmp_path: Path) -> None:
+    # Realtime, on the wall clock: the launcher SIGKILLs joint_3 1 s into the run and starts its row
+    # again 0.3 s later; the fresh process says it is up (boot-up heartbeat) and takes the next SYNC.
+    # on_node_loss = "continue", a 1 s watchdog and a 2 s heartbeat timeout: the run goes on to its end.
+    # A 10 ms period (8 ms deadline) so that this shared 2-core VM keeps up.
+    out = tmp_path / "rt_restart"
+    over = {"run.trajectory": "step", "trajectory.step_duration_s": 3.0, "run.period_s": 0.01, "plant.substeps": 12,
+            "timing.deadline_us": 8000.0, "safety.on_node_loss": "continue",
+            "faults": [{"kind": "restart", "node": "joint_3", "at_s": 1.0, "delay_s": 0.3}]}
+    rc, s = stack_runner(over, out, mode="realtime")
+    assert rc == 0 and s is not None and s["exit"]["reason"] == "run complete", _diag(out)
+    assert_no_orphans(out)
+    assert s["exit"]["replaced_exit_codes"] == {"joint_3": [-signal.SIGKILL]}
+    assert all(c == 0 for c in s["exit"]["node_exit_codes"].values())  # the fresh joint_3 ended with the run
+    launcher = [e["text"] for e in s["events"] if e.get("by") == "launcher"]
+    assert launcher[0].startswith("joint_3: SIGKILL at ") and launcher[1:] == [
+        "joint_3 killed by its fault (exit status -9)", launcher[2]] and launcher[2].startswith("joint_3 restarted")
+    ctrl = decoded(out)["ctrl"]
+    boot = [t for t, sig in of(ctrl, "HEARTBEAT_JOINT_3") if sig["state"] == 5]
+    assert len(boot) == 1
+    states = _cycles(ctrl, "JOINT_STATE_J3")
+    gap = [k for k in range(states[0], states[-1]) if k not in set(states)]
+    assert gap and 80 <= gap[0] and states[-1] == s["cycles"] - 1  # away for a while, then to the end
+    (rec,) = s["faults"]
+    assert rec["back_cycle"] is not None and rec["back_cycle"] > gap[0] and "rejoin_cycle" not in rec
+    assert rec["detected_cycle"] is not None  # the others' deadline, once its state was missing

@@ -329,7 +329,7 @@ def record(f: NodeFault, cfg: RunConfig, arrays: dict[str, np.ndarray], rec: dic
     if a is not None:
         last = min(a.last, n - 1)
         rec["last_cycle"] = last
-        if a.rejoin is not None:
+        if a.rejoin is not None and plan.lockstep:  # realtime: it rejoins when it is up (back_cycle)
             rec["rejoin_cycle"] = a.rejoin
     rec["node"] = f.node
     rec["acts_on"] = {
@@ -360,7 +360,7 @@ def record(f: NodeFault, cfg: RunConfig, arrays: dict[str, np.ndarray], rec: dic
     if found:
         rec["detected_cycle"], rec["detected_by"] = min(found)
         rec["detections"] = [{"cycle": c, "by": by} for c, by in sorted(found)]
-    if a is not None and a.kind != "crash":
+    if f.kind in ("hang", "restart", "bus_off"):
         rec["back_cycle"] = _back(arrays, f.node, last + 1, n)
     if cfg.run.mode == "realtime" and f.kind in ("crash", "restart", "hang"):
         rec["acts_on"] += " (realtime: by the launcher, on the wall clock from the run's start)"
