@@ -377,6 +377,10 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
         codes = stack.reap()
     pids = {n: p.pid for n, p in stack.procs.items() if p.pid is not None}
     summary = collect(cfg, out, pids)
+    stop = next((e["text"] for e in reversed(summary.get("events", [])) if e.get("kind") == "run"
+                 and str(e.get("text", "")).startswith("stop: ")), "stop: done")
+    if rc == EXIT_NODE_DIED and stop != "stop: done":
+        why = f"{why}: {stop[len('stop: '):]}"  # what the supervisor stopped on (a node lost, a safe state)
     summary["exit"] = {"status": rc, "reason": why, "node_exit_codes": codes}
     if stack.unplanned is not None:
         summary["exit"]["node"] = stack.unplanned[0]
