@@ -173,3 +173,29 @@ def test_restart_of_a_joint_controller_in_realtime(stack_runner, tmp_path: Path)
     (rec,) = s["faults"]
     assert rec["back_cycle"] is not None and rec["back_cycle"] > gap[0] and "rejoin_cycle" not in rec
     assert rec["detected_cycle"] is not None  # the others' deadline, once its state was missing
+
+
+def test_bus_off_of_the_supervisor_in_realtime_trips_the_sync_watchdog(stack_runner, tmp_path: Path) -> None:
+    # The supervisor's CAN controller off the bus 1 s into the run for 0.5 s (50 cycles of 10 ms, and one
+    # to recover): no SYNC reaches the joint controllers, whose SYNC watchdogs (20 periods) latch their
+    # safe state and say so (EMCY 32), a message the supervisor, off the bus, never gets. Back on the bus
+    # (EMCY 33) it releases SYNC again; the controllers' heartbeats now say FAULT, and it e-stops.
+    out = tmp_path / "rt_sup_bus_off"
+    over = {"run.trajectory": "step", "trajectory.step_duration_s": 3.0, "run.period_s": 0.01, "plant.substeps": 12,
+            "timing.deadline_us": 8000.0, "safety.watchdog_cycles": 20,
+            "faults": [{"kind": "bus_off", "node": "supervisor", "at_s": 1.0, "duration_s": 0.5}]}
+    rc, s = stack_runner(over, out, mode="realtime")
+    assert rc == 1 and s is not None and "safe state" in s["exit"]["reason"], _diag(out)
+    assert_no_orphans(out)
+    ctrl = decoded(out)["ctrl"]
+    syncs = _cycles(ctrl, "SYNC")
+    assert syncs[:100] == list(range(100)) and syncs[100] == 151  # none of 100..150 reached the bus
+    for j in range(1, 7):
+        lost = [e for e in of_emcy(ctrl, f"joint_{j}") if e["code"] == 32]
+        assert len(lost) == 1 and lost[0]["info"] == 20, (j, of_emcy(ctrl, f"joint_{j}"))
+    nodes = {n["name"]: n for n in s["nodes"]}
+    assert all(nodes[f"joint_{j}"]["safe_state_cycle"] == 99 for j in range(1, 7))  # the last SYNC they had
+    assert [(e["code"], e["cycle"]) for e in of_emcy(ctrl, "supervisor")] == [(33, 151)]
+    texts = [e["text"] for e in s["events"] if e["kind"] == "fault"]
+    assert texts and "heartbeat says FAULT (in its safe state)" in texts[0], texts
+    assert not [e for e in s["events"] if e.get("code") == 32]  # the EMCY 32s never reached it

@@ -20,7 +20,7 @@ from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import commanded_acceleration, parse_scheme
 from hil.faults.nodes import node_plan
-from hil.node import NEVER, Frame, NodeBase, unwrap16
+from hil.node import NEVER, STATES, Frame, NodeBase, unwrap16
 
 EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE, EMCY_SYNC_LOST = 0, 1, 2, 32
 MAILBOX_RETRY_S = 0.0002
@@ -168,6 +168,12 @@ class JointCtrl(NodeBase):
         if self.enc_cycle < 0:
             return []
         return super().boot()
+
+    def heartbeat(self) -> Frame:
+        """A controller latched in its safe state says FAULT in its heartbeats too (it still runs), so
+        the supervisor learns it even when the EMCY that said so was lost (it was off the bus)."""
+        f = super().heartbeat()
+        return f._replace(state=STATES["FAULT"]) if self.safe and self.state == "RUN" else f
 
     def _no_sync(self, now: float) -> list[Frame]:
         """Realtime: no SYNC for `sync_limit_s`. The safe state, latched and said once (EMCY 32), then

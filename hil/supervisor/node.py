@@ -370,6 +370,10 @@ class Supervisor(NodeBase):
         if self.state != "RUN" or self.finished:
             return []
         if self.realtime:
+            if st == "FAULT" and peer.startswith("joint_"):
+                # Its safe state, said by its heartbeat: the EMCY that said it first may have been lost.
+                self.event(now, "fault", f"{peer}: heartbeat says FAULT (in its safe state)")
+                return self.stop(now, reason=f"{peer} safe state")
             return self._back(peer, now, f"{peer}: heartbeat back ({st})") if peer in self.lost else []
         if st == "BOOT":
             # A restarted node is up: the held release may go (its heartbeats count from there).
