@@ -199,3 +199,32 @@ def test_bus_off_of_the_supervisor_in_realtime_trips_the_sync_watchdog(stack_run
     texts = [e["text"] for e in s["events"] if e["kind"] == "fault"]
     assert texts and "heartbeat says FAULT (in its safe state)" in texts[0], texts
     assert not [e for e in s["events"] if e.get("code") == 32]  # the EMCY 32s never reached it
+
+
+def test_hang_of_the_coprocessor_in_realtime(stack_runner, tmp_path: Path) -> None:
+    # Realtime: the launcher SIGSTOPs the coprocessor 1 s into the run and SIGCONTs it 0.3 s later (30
+    # periods of 10 ms). Meanwhile every joint controller misses its torques at the deadline and holds its
+    # last code; 30 misses are fewer than the watchdog's 100 and the heartbeat timeout is 2 s, so the run
+    # goes on and completes once the torques are back.
+    out = tmp_path / "rt_hang"
+    over = {"run.trajectory": "step", "trajectory.step_duration_s": 3.0, "run.period_s": 0.01, "plant.substeps": 12,
+            "timing.deadline_us": 8000.0,
+            "faults": [{"kind": "hang", "node": "dynamics", "at_s": 1.0, "duration_s": 0.3}]}
+    rc, s = stack_runner(over, out, mode="realtime")
+    assert rc == 0 and s is not None and s["exit"]["reason"] == "run complete", _diag(out)
+    assert_no_orphans(out)
+    launcher = [e["text"] for e in s["events"] if e.get("by") == "launcher"]
+    assert [t.split(" at ")[0] for t in launcher] == ["dynamics: SIGSTOP", "dynamics: SIGCONT"], launcher
+    missed = np.flatnonzero(np.load(out / "traces.npz")["miss"].any(axis=1)).tolist()
+    runs: list[list[int]] = []  # runs of consecutive missed cycles
+    for k in missed:
+        if runs and k == runs[-1][1] + 1:
+            runs[-1][1] = k
+        else:
+            runs.append([k, k])
+    longest = max(runs, key=lambda r: r[1] - r[0])
+    assert longest[0] >= 95 and longest[1] - longest[0] + 1 >= 20, (missed, runs)  # the hang, in cycles
+    (rec,) = s["faults"]
+    assert rec["detected_cycle"] is not None and rec["detected_cycle"] >= 100 and rec["back_cycle"] is not None
+    assert rec["safe_state_cycle"] is None  # fewer misses than the watchdog's
+    decoded(out)  # the logs read back
