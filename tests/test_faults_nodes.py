@@ -175,7 +175,9 @@ def test_the_bus_off_gate_drops_the_window_and_says_it_is_back(tmp_path: Path) -
          "faults.0.crash.probability"),
         ('[[faults]]\nkind = "restart"\nnode = "joint_1"\nat_cycle = 5\n', "faults.0.restart.delay_s"),
         ('[[faults]]\nkind = "restart"\nnode = "joint_1"\nat_cycle = 5\ndelay_s = 0.001\n', "faults.0.delay_s"),
-        ('[[faults]]\nkind = "restart"\nnode = "plant"\nat_cycle = 5\ndelay_s = 1.0\n', "faults.0.node"),
+        ('[[faults]]\nkind = "restart"\nnode = "supervisor"\nat_cycle = 5\ndelay_s = 1.0\n[run]\nmode = "realtime"\n',
+         "faults.0.node"),
+        ('[[faults]]\nkind = "hang"\nnode = "plant"\nat_cycle = 5\n', "faults.0.node"),
         ('[[faults]]\nkind = "slow"\nnode = "joint_1"\nextra_us = -5.0\n', "faults.0.slow.extra_us"),
         ('[[faults]]\nkind = "slow"\nnode = "joint_1"\nextra_us = 5.0\nprobability = 1.5\n',
          "faults.0.slow.probability"),
@@ -186,8 +188,9 @@ def test_the_bus_off_gate_drops_the_window_and_says_it_is_back(tmp_path: Path) -
         ('[safety]\non_node_loss = "shrug"\n', "safety.on_node_loss"),
     ],
     ids=["unknown-role", "negative-time", "at-cycle-0", "supervisor-in-lockstep", "crash-with-length",
-         "crash-probability", "restart-without-delay", "restart-delay-under-2-cycles", "restart-plant",
-         "negative-extra", "probability-above-1", "two-absences", "heartbeat-timeout-too-short", "unknown-policy"],
+         "crash-probability", "restart-without-delay", "restart-delay-under-2-cycles", "restart-supervisor",
+         "plant", "negative-extra", "probability-above-1", "two-absences", "heartbeat-timeout-too-short",
+         "unknown-policy"],
 )
 def test_bad_node_fault_configs_exit_2_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture, faults: str,
                                                       key: str) -> None:
@@ -197,3 +200,59 @@ def test_bad_node_fault_configs_exit_2_naming_the_key(tmp_path: Path, capsys: py
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and key in err[0], err
     assert not (tmp_path / "never" / "summary.json").exists()
+
+
+def _rt_supervisor(policy: str):
+    cfg = load_config().with_overrides(run={"mode": "realtime", "trajectory": "step"},
+                                       trajectory={"step_duration_s": 2.0}, timing={"heartbeat_timeout_s": 0.5},
+                                       safety={"on_node_loss": policy, "pause_timeout_s": 1.0})
+    eff, arm, traj = load_run(cfg)
+    sup = build_node("supervisor", eff, arm, traj)
+    for p in sup.peers:
+        _feed(sup, f"HEARTBEAT_{p.upper()}", 0.0, state=STATES["READY"], counter=1)
+    sup.idle(0.0)
+    return sup
+
+
+def _drive(sup, t0: float, t1: float, beating: list[str]) -> list:
+    """The realtime supervisor's timers from t0 to t1 (1 ms steps), the `beating` peers' heartbeats every 0.1 s."""
+    out, t = [], t0
+    while t < t1 and not sup.finished:
+        if round(t * 1000) % 100 == 0:
+            for p in beating:
+                _feed(sup, f"HEARTBEAT_{p.upper()}", t, state=STATES["RUN"], counter=2)
+        if sup.cycle_timer() <= t:
+            out += sup.on_cycle_timer(t)
+        t += 0.001
+    return out
+
+
+@pytest.mark.parametrize("policy", ["pause", "continue"])
+def test_realtime_node_loss_pauses_or_continues_and_a_restart_resumes(policy: str) -> None:
+    sup = _rt_supervisor(policy)
+    others = [p for p in sup.peers if p != "dynamics"]
+    out = _drive(sup, 0.0, 0.6, others)  # the coprocessor's last heartbeat was at 0.0: lost after 0.5 s
+    lost = [f for f in out if f.NAME == "EMCY_SUPERVISOR"]
+    assert [(f.code, f.info) for f in lost] == [(35, 2)] and "dynamics" in sup.lost and not sup.finished
+    k = sup.cycle
+    _drive(sup, 0.6, 0.8, others)
+    if policy == "pause":
+        assert sup.paused_since is not None and sup.cycle == k  # no SYNC while paused
+    else:
+        assert sup.paused_since is None and sup.cycle > k + 50  # degraded, but running
+    k = sup.cycle
+    out = _feed(sup, "HEARTBEAT_DYNAMICS", 0.8, state=STATES["BOOT"], counter=1)  # a restarted coprocessor
+    assert [(f.code, f.info) for f in out if f.NAME == "EMCY_SUPERVISOR"] == [(36, 2)] and not sup.lost
+    assert sup.paused_since is None
+    _drive(sup, 0.8, 0.9, [*others, "dynamics"])
+    assert sup.cycle >= k + 40  # the schedule goes on (resumed where it paused)
+    texts = [e["text"] for e in sup.events if e["kind"] == "run"]
+    assert ("dynamics lost: paused until it is back" in texts) is (policy == "pause")
+    assert "dynamics: heartbeat back (BOOT)" in texts
+
+
+def test_a_realtime_pause_that_outlasts_its_timeout_stops_the_run() -> None:
+    sup = _rt_supervisor("pause")
+    _drive(sup, 0.0, 2.0, [p for p in sup.peers if p != "dynamics"])
+    assert sup.finished and sup.state == "FAULT"
+    assert [e["text"] for e in sup.events if e["kind"] == "run"][-1] == "stop: pause timed out"

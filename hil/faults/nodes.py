@@ -42,10 +42,11 @@ BUS_OFF_RECOVERY_BITS = 128 * 11  # a CAN controller waits 128 x 11 recessive bi
 EMCY_BUS_OFF_RECOVERED = 33
 EMCY_STATE_MISSING = 34  # the coprocessor computed on a stale joint state
 EMCY_NODE_LOST, EMCY_NODE_BACK = 35, 36  # the supervisor's: a peer's heartbeat lost, and back
-# In lockstep the supervisor and the plant are the run's clocks (SYNC and the encoders): without them
-# no cycle passes, so their faults are realtime only, as is restarting them.
+# In lockstep the supervisor is the run's clock (SYNC): without it no cycle passes, so its faults are
+# realtime only, and it is never restarted (the run's state lives in it). The plant is not a node of
+# the control computer (its faults are the sensor and actuator kinds).
 LOCKSTEP_TARGETS = ("dynamics", *(f"joint_{j}" for j in range(1, 7)))
-NO_RESTART = ("supervisor", "plant")
+NO_RESTART = ("supervisor",)
 COMPUTES = LOCKSTEP_TARGETS  # the nodes whose compute time is modeled (`slow`)
 # The run's commands reach every live node, so that a node hung or off the bus to the end still ends.
 EXEMPT = frozenset({"RUN_CONTROL"})
@@ -63,6 +64,9 @@ def check(i: int, f: NodeFault, cfg: RunConfig, codec: Codec, n_cycles: int) -> 
     if f.node not in roles:
         raise ConfigError(f"{key}.node", f"unknown node role {f.node!r}; known: {', '.join(roles)}")
     lockstep = cfg.run.mode == "lockstep"
+    if f.node == "plant":
+        raise ConfigError(f"{key}.node", "the plant is the arm, not a node of the control computer; its faults "
+                                         "are the sensor and actuator kinds")
     if (lockstep or f.kind == "slow") and f.node not in LOCKSTEP_TARGETS:
         why = ("its compute time is not modeled" if f.kind == "slow" else
                "in lockstep it is the run's clock (no cycle passes without it); fault it in realtime")
@@ -166,8 +170,7 @@ class NodePlan:
                         rejoin = d + 2
                 last = rejoin - 1
             elif isinstance(f, BusOffFault):
-                bitrate = cfg.bus.ctrl.bitrate if f.node != "plant" else cfg.bus.wiring.bitrate
-                last += math.ceil(BUS_OFF_RECOVERY_BITS / bitrate / T)
+                last += math.ceil(BUS_OFF_RECOVERY_BITS / cfg.bus.ctrl.bitrate / T)
             elif isinstance(f, HangFault):
                 pass
             absences.append(Absence(i, f.kind, f.node, first, min(last, n_cycles), rejoin))
