@@ -17,8 +17,9 @@ SIGCONTs (`hang`) a node on the wall clock from the run's start; in lockstep a c
 itself at its cycle. A `restart` row is started again (after its delay in realtime, at once in
 lockstep, where the supervisor holds the cycle before its rejoin until it is up). A node that dies
 unplanned is the supervisor's to handle first (the others reach their safe state, the supervisor
-stops the run); the launcher stops the stack itself once `timing.heartbeat_timeout_s` plus a grace
-has passed without that, and the exit status and the summary name the node.
+stops the run); under `safety.on_node_loss = "stop"` the launcher stops the stack itself once
+`timing.heartbeat_timeout_s` plus a grace has passed without that. The exit status and the summary
+name the node.
 """
 
 from __future__ import annotations
@@ -199,7 +200,9 @@ class Stack:
                         # The supervisor's to handle first: the others reach their safe state, it stops the run.
                         self.unplanned = (name, rc, now)
                         self.event("node", f"{name} died (exit status {rc})", node=name, exit_status=rc)
-            if self.unplanned is not None and now - self.unplanned[2] > self.cfg.timing.heartbeat_timeout_s + GRACE_S:
+            # The backstop, where a loss is to stop the run (under "continue" or "pause" the supervisor decides).
+            if self.unplanned is not None and self.cfg.safety.on_node_loss == "stop" and \
+                    now - self.unplanned[2] > self.cfg.timing.heartbeat_timeout_s + GRACE_S:
                 name, rc, _ = self.unplanned
                 return EXIT_NODE_DIED, f"{name} died (exit status {rc}); the supervisor did not stop the run in " \
                                        f"{self.cfg.timing.heartbeat_timeout_s + GRACE_S:g} s; see logs/{name}.log"

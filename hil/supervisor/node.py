@@ -180,6 +180,8 @@ class Supervisor(NodeBase):
         out: list[Frame] = [self._Sync(cycle=k), *self.periodic_heartbeat(k)]
         if self.realtime:
             self.setpoints_due = k + 1
+            for p in self.lost:  # the node_lost trace (lockstep marks it at its end-of-cycle watch)
+                self.lost_tr[k, self.peers.index(p)] = 1
         else:
             out += self._setpoints(k + 1)
         return out
@@ -278,6 +280,8 @@ class Supervisor(NodeBase):
     def _lost(self, p: str, now: float) -> list[Frame]:
         """A peer found lost: say so on the bus (EMCY), then what `safety.on_node_loss` says."""
         self.lost[p] = self.cycle
+        if self.realtime and 0 <= self.cycle < self.n_cycles:
+            self.lost_tr[self.cycle, self.peers.index(p)] = 1
         out = [self.emcy(EMCY_NODE_LOST, max(self.cycle, 0), 0, NODE_IDS[p])]
         if self.policy == "stop":
             return out + self.stop(now, reason=f"{p} lost")
