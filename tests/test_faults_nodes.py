@@ -234,7 +234,8 @@ def test_realtime_node_loss_pauses_or_continues_and_a_restart_resumes(policy: st
     out = _drive(sup, 0.0, 0.6, others)  # the coprocessor's last heartbeat was at 0.0: lost after 0.5 s
     lost = [f for f in out if f.NAME == "EMCY_SUPERVISOR"]
     assert [(f.code, f.info) for f in lost] == [(35, 2)] and "dynamics" in sup.lost and not sup.finished
-    assert np.flatnonzero(sup.lost_tr[:, 0]).tolist() == [sup.cycle]  # the node_lost trace, from the loss on
+    # The node_lost trace, from the loss on (paused: no cycle after it; continuing: every one).
+    assert np.flatnonzero(sup.lost_tr[:, 0]).tolist() == list(range(sup.lost["dynamics"], sup.cycle + 1))
     k = sup.cycle
     _drive(sup, 0.6, 0.8, others)
     if policy == "pause":
