@@ -186,11 +186,13 @@ def test_the_bus_off_gate_drops_the_window_and_says_it_is_back(tmp_path: Path) -
         ('[[faults]]\nkind = "hang"\nnode = "joint_1"\nat_cycle = 5\n[timing]\nheartbeat_timeout_s = 0.04\n',
          "timing.heartbeat_timeout_s"),
         ('[safety]\non_node_loss = "shrug"\n', "safety.on_node_loss"),
+        ("".join(f'[[faults]]\nkind = "hang"\nnode = "joint_{j}"\nat_cycle = {10 + j}\ncycles = 20\n'
+                 for j in range(1, 7)), "faults.5.node"),
     ],
     ids=["unknown-role", "negative-time", "at-cycle-0", "supervisor-in-lockstep", "crash-with-length",
          "crash-probability", "restart-without-delay", "restart-delay-under-2-cycles", "restart-supervisor",
          "plant", "negative-extra", "probability-above-1", "two-absences", "heartbeat-timeout-too-short",
-         "unknown-policy"],
+         "unknown-policy", "every-joint-away"],
 )
 def test_bad_node_fault_configs_exit_2_naming_the_key(tmp_path: Path, capsys: pytest.CaptureFixture, faults: str,
                                                       key: str) -> None:

@@ -88,6 +88,15 @@ def check(i: int, f: NodeFault, cfg: RunConfig, codec: Codec, n_cycles: int) -> 
             if g.kind in ABSENT_KINDS and getattr(g, "node", None) == f.node:
                 raise ConfigError(f"{key}.node", f"{f.node!r} already has a {g.kind} fault (faults.{j}); "
                                                  "one absence per node")
+        if lockstep and f.node.startswith("joint_"):
+            # Six joint controllers away at once: no frame would end the cycle (nothing to run on).
+            plan = NodePlan(cfg, n_cycles)
+            joints = [a for a in plan.absences if a.node.startswith("joint_")]
+            if len(joints) >= 6 and i == max(a.index for a in joints):  # named at the last of them
+                first_all, last_all = max(a.first for a in joints), min(a.last for a in joints)
+                if first_all <= last_all:
+                    raise ConfigError(f"{key}.node", f"every joint controller would be away at cycle {first_all}; "
+                                                     "nothing would run the arm")
 
 
 def _delay_cycles(f: RestartFault, period_s: float) -> int:
