@@ -228,3 +228,25 @@ def test_hang_of_the_coprocessor_in_realtime(stack_runner, tmp_path: Path) -> No
     assert rec["detected_cycle"] is not None and rec["detected_cycle"] >= 100 and rec["back_cycle"] is not None
     assert rec["safe_state_cycle"] is None  # fewer misses than the watchdog's
     decoded(out)  # the logs read back
+
+
+def test_two_node_faults_under_ijc1(stack_runner, tmp_path: Path) -> None:
+    # Under IJC1 the coprocessor computes nothing (its cycle is SYNC and its heartbeat): restarted at 40
+    # for 70 cycles, and joint_5 crashed at 60, on_node_loss = "continue". The supervisor finds both lost
+    # by their heartbeats (74 and 86), the coprocessor rejoins at 110, the run completes without joint_5.
+    out = tmp_path / "two"
+    faults = [{"kind": "restart", "node": "dynamics", "at_cycle": 40, "delay_cycles": 70},
+              {"kind": "crash", "node": "joint_5", "at_cycle": 60}]
+    rc, s = stack_runner({**BASE, "run.scheme": "IJC1", "safety.on_node_loss": "continue", "faults": faults}, out)
+    assert rc == 0 and s is not None, _diag(out)
+    got = assert_equals_reference(out)
+    assert_no_orphans(out)
+    assert [r["detected_cycle"] for r in s["faults"]] == [74, 86]
+    assert np.flatnonzero(np.isnan(got["u"][:, 4])).tolist() == list(range(60, N))
+    ctrl = decoded(out)["ctrl"]
+    assert [(e["code"], e["cycle"], e["info"]) for e in of_emcy(ctrl, "supervisor")] == [
+        (35, 74, 2), (35, 86, 15), (36, 108, 2)]  # lost, lost, and the coprocessor back (its rejoin)
+    hb = [sig["state"] for _, sig in of(ctrl, "HEARTBEAT_DYNAMICS")]
+    assert hb.count(5) == 1  # one boot-up
+    assert s["exit"]["replaced_exit_codes"] == {"dynamics": [-signal.SIGKILL]}
+    assert s["exit"]["node_exit_codes"]["joint_5"] == -signal.SIGKILL

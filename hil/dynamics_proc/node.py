@@ -138,6 +138,8 @@ class Dynamics(NodeBase):
 
     def on_sync(self, f: Frame, now: float) -> list[Frame]:
         self.sync_cycle, self.sync_time = f.cycle, now
+        if not self.scheme.uses_dynamics and self.state == "RUN":
+            self.last_done = f.cycle  # under IJC its cycle is SYNC and its heartbeat (a crash waits for it)
         return self.periodic_heartbeat(self.sync_cycle)
 
     def _compute(self, k: int, now: float) -> list[Frame]:
