@@ -74,6 +74,10 @@ class LocalEngine:
                     for load in self.load.values():
                         load.reset_cycle()
                 cycle = sup.cycle
+        if sup.held is not None and not sup.finished:
+            # The stack would stall there (its stall watchdog); the reference has no wall clock to wait on.
+            raise RuntimeError(f"the reference run is held before cycle {sup.held} for "
+                               f"{sup.rejoin_at.get(sup.held)}, which never came up")
         self._send(q, sup, sup.shutdown())
         self._drain(q)
 
