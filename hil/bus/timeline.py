@@ -132,6 +132,13 @@ class Timeline:
         nominal, data = frame_bits(n_bytes, fd)
         return (nominal / rates[0] + data / (rates[1] if brs else rates[0])) * 1e6
 
+    def _joint_extras(self, k: int) -> tuple[float, ...]:
+        """Each joint controller's extra compute in cycle k (`slow` faults), µs; () when none is slow."""
+        if self.joint_slow is None:
+            return ()
+        extras = tuple(self.joint_slow(k, j) for j in range(1, self.n_joints + 1))
+        return extras if any(extras) else ()
+
     def cycle(self, k: int, dynamics_compute_us: float) -> tuple[list[Request], list[float]]:
         """Cycle k's requests and when each was sent; the TORQUE_CMD is the last request."""
         rates = self._rates(k)
@@ -150,8 +157,8 @@ class Timeline:
                 ready = 0.0 if node == "supervisor" else sync_end
                 reqs.append(self._request(f"HEARTBEAT_{node.upper()}", ready, rates))
         first_state = len(reqs)
-        extra = self.joint_slow
-        reqs += [self._request(f"JOINT_STATE_J{j}", sync_end + self.joint_compute_us + (extra(k, j) if extra else 0.0),
+        extra = self._joint_extras(k)
+        reqs += [self._request(f"JOINT_STATE_J{j}", sync_end + self.joint_compute_us + (extra[j - 1] if extra else 0.0),
                                rates) for j in range(1, self.n_joints + 1)]
         done = arbitrate(reqs)
         states_in = max(done[first_state:first_state + self.n_joints])
