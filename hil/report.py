@@ -101,9 +101,12 @@ def print_faults(s: dict, console: Console | None = None, max_events: int = 12) 
                 reaction = f"not injected: {f.get('acts_on')}"
             t.add_row(str(f["index"]), f["kind"], f"{f['first_cycle']}-{f['last_cycle']}", det_s, reaction or "-")
         con.print(t)
-    events = [e for e in s.get("events") or [] if e.get("kind") in _SHOWN_EVENTS and e.get("cycle", 0) >= 0]
+    # The launcher's events (injections on the wall clock, deaths, restarts) carry no cycle.
+    events = [e for e in s.get("events") or [] if e.get("kind") in _SHOWN_EVENTS and (e.get("cycle") or 0) >= 0]
     if faults or any(e.get("kind") != "run" for e in events):
         for e in events[:max_events]:
-            con.print(f"  cycle {e['cycle']:>5}  {e['kind']:<6} {e['text']}")
+            when = (f"cycle {e['cycle']:>5}" if e.get("cycle") is not None
+                    else f"wall {e.get('wall_s', 0.0):>6.2f} s")
+            con.print(f"  {when}  {e['kind']:<6} {e.get('text', '')}")
         if len(events) > max_events:
             con.print(f"  ... {len(events) - max_events} more events in summary.json")

@@ -49,6 +49,12 @@ EMCY_CODE = {
     16: "ENCODER_JUMP",
     17: "ENCODER_STUCK",
     18: "JOINT_LIMIT",
+    # Node and bus-off faults (hil.faults.nodes).
+    32: "SYNC_LOST",
+    33: "BUS_OFF_RECOVERED",
+    34: "STATE_MISSING",
+    35: "NODE_LOST",
+    36: "NODE_BACK",
 }
 
 # kind -> (bits, signed, float, natural min, natural max)

@@ -113,6 +113,8 @@ class Timeline:
     slow: tuple[SlowBus, ...] = ()
     # A `delay` frame fault: (frame name, cycle) -> µs the sender queues that frame late (hil.bus.frame_faults).
     frame_delay: Callable[[str, int], float] | None = None
+    # A slow joint controller (`slow` node fault): (cycle, joint 1..n) -> its extra compute, µs.
+    joint_slow: Callable[[int, int], float] | None = None
 
     @classmethod
     def from_config(cls, codec: Codec, ctrl: BusSettings, n_joints: int, joint_compute_us: float,
@@ -136,6 +138,13 @@ class Timeline:
         nominal, data = frame_bits(n_bytes, fd)
         return (nominal / rates[0] + data / (rates[1] if brs else rates[0])) * 1e6
 
+    def _joint_extras(self, k: int) -> tuple[float, ...]:
+        """Each joint controller's extra compute in cycle k (`slow` faults), µs; () when none is slow."""
+        if self.joint_slow is None:
+            return ()
+        extras = tuple(self.joint_slow(k, j) for j in range(1, self.n_joints + 1))
+        return extras if any(extras) else ()
+
     def cycle(self, k: int, dynamics_compute_us: float) -> tuple[list[Request], list[float]]:
         """Cycle k's requests and when each was sent; the TORQUE_CMD is the last request."""
         rates = self._rates(k)
@@ -155,8 +164,10 @@ class Timeline:
                 reqs.append(self._request(f"HEARTBEAT_{node.upper()}", ready, rates))
         first_state = len(reqs)
         late = self.frame_delay or _on_time
-        reqs += [self._request(name, sync_end + self.joint_compute_us + late(name, k), rates)
-                 for name in (f"JOINT_STATE_J{j}" for j in range(1, self.n_joints + 1))]
+        extra = self._joint_extras(k)
+        reqs += [self._request(name, sync_end + self.joint_compute_us + (extra[j - 1] if extra else 0.0)
+                               + late(name, k), rates)
+                 for j, name in ((j, f"JOINT_STATE_J{j}") for j in range(1, self.n_joints + 1))]
         done = arbitrate(reqs)
         states_in = max(done[first_state:first_state + self.n_joints])
         reqs.append(self._request("TORQUE_CMD", states_in + dynamics_compute_us + late("TORQUE_CMD", k), rates))

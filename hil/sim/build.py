@@ -87,9 +87,15 @@ def make_timeline(cfg: RunConfig, n: int, codec: Codec, n_cycles: int) -> Timeli
     tl = Timeline.from_config(codec, cfg.bus.ctrl, n, cfg.timing.joint_compute_us, cfg.run.period_s,
                               cfg.timing.heartbeat_cycles, {r: NODE_IDS[r] for r in on_ctrl}, babble, slow)
     from hil.faults.frames import timeline_delay
+    from hil.faults.nodes import node_plan
 
     delay = timeline_delay(cfg, codec, n_cycles, n)
-    return tl if delay is None else dataclasses.replace(tl, frame_delay=delay)
+    if delay is not None:
+        tl = dataclasses.replace(tl, frame_delay=delay)
+    plan = node_plan(cfg, n_cycles)
+    if any(s.node.startswith("joint_") for s in plan.slows):  # slow joint controllers: their states later
+        tl = dataclasses.replace(tl, joint_slow=lambda k, j: plan.slow_us(f"joint_{j}", k))
+    return tl
 
 
 def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec: Codec | None = None) -> NodeBase:

@@ -21,9 +21,10 @@ from hil.arm.drive import encoder_angle
 from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
+from hil.faults.nodes import EMCY_NODE_BACK, EMCY_NODE_LOST, node_plan
 from hil.faults.sensors import EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK, EMCY_JOINT_LIMIT, EMCY_SATURATION
 from hil.joint_ctrl.node import EMCY_BAD_FRAME
-from hil.node import COMMANDS, IDLE_S, NEVER, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
+from hil.node import COMMANDS, IDLE_S, NEVER, NODE_IDS, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
 from hil.trajectory import Trajectory
 
 SETPOINT_PHASE = 0.6  # realtime: setpoints go out at 60 % of the period, after the torques
@@ -34,10 +35,13 @@ EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state",
              EMCY_SATURATION: "amplifier saturated (current limit)",
              EMCY_ENCODER_JUMP: "encoder jump (implausible reading): zero torque latched",
              EMCY_ENCODER_STUCK: "encoder stuck (no count change under a large torque): zero torque latched",
-             EMCY_BAD_FRAME: "bad frame (E2E CRC or range check failed)"}
+             EMCY_BAD_FRAME: "bad frame (E2E CRC or range check failed)",
+             32: "watchdog: no SYNC, safe state", 33: "back on the bus after bus-off",
+             34: "joint state missing: computed on its last one"}
 EMCY_SAFE_STATE = 2
-# A joint that reports one of these no longer follows the trajectory: the supervisor e-stops.
-ESTOP_CODES = frozenset({EMCY_SAFE_STATE, EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK})
+# A joint that reports one of these no longer follows the trajectory: the supervisor e-stops (its
+# safe state for no torque or no SYNC, or an encoder it cannot trust).
+ESTOP_CODES = frozenset({EMCY_SAFE_STATE, 32, EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK})
 # The `estop` trace: why the run was stopped, in the cycle it was (hil.faults.sensors.STOP_REASONS).
 STOP_FOLLOWING, STOP_SAFE_STATE, STOP_LIMIT, STOP_HEARTBEAT, STOP_STALLED = 1, 2, 3, 4, 5
 MAX_EVENTS = 10_000
@@ -72,6 +76,19 @@ class Supervisor(NodeBase):
         self.events: list[dict] = []
         self.failure: str | None = None
         self.estop: tuple[int, str] | None = None  # lockstep: (the cycle to stop after, why)
+        # Node loss (docs/faults.md): the plan of node faults, what to do on a loss, who is lost.
+        self.plan = node_plan(cfg, traj.n_steps)
+        self.policy = cfg.safety.on_node_loss
+        self.pause_timeout = cfg.safety.pause_timeout_s
+        # Lockstep: each peer's heartbeats as the cycles they were due in (previous, latest), so that
+        # a heartbeat read a cycle late counts the same as one read on time.
+        self.hb_due = {p: [0, 0] for p in self.peers}
+        self.lost: dict[str, int] = {}  # peer -> the cycle its loss was found
+        self.rejoin_at = self.plan.rejoins()  # lockstep: cycle -> the restarted node that rejoins after it
+        self.booted: set[str] = set()  # boot-up heartbeats (a restarted node) not yet taken
+        self.held: int | None = None  # lockstep: the cycle whose release waits for a restarted node
+        self.paused_since: float | None = None  # realtime: the pause (on_node_loss = "pause")
+        self.lost_tr = np.zeros((traj.n_steps, len(self.peers)), dtype=np.int8)
         by_label = {dbc_label(p): p for p in self.peers}
         self.hb_names = {f"HEARTBEAT_{lbl}": p for lbl, p in by_label.items()}
         self.stats_names = {f"STATS_{lbl}": p for lbl, p in by_label.items()}
@@ -101,7 +118,9 @@ class Supervisor(NodeBase):
             self.handlers.update(dict.fromkeys(self.state_names, self.on_state))
             if self.uses_dynamics:
                 self.handlers["TORQUE_CMD"] = self.on_state
-                self.mailbox |= frozenset(self.state_names)
+                # A coprocessor that may be away (its node faults): the joint states wake it too.
+                if not self.plan.ever_away("dynamics"):
+                    self.mailbox |= frozenset(self.state_names)
         else:
             # Timed by its clock alone: the joint states only feed the following-error check.
             self.handlers.update(dict.fromkeys(self.state_names, self.on_state))
@@ -171,9 +190,18 @@ class Supervisor(NodeBase):
         self.cycle = k
         self.seen[:] = False
         self.seen[self.n] = not self.uses_dynamics
+        if self.plan.any_away and not self.realtime:
+            # The nodes away in this cycle send nothing: the barrier does not wait for them.
+            for j in range(self.n):
+                if self.plan.away(f"joint_{j + 1}", k):
+                    self.seen[j] = True
+            if self.plan.away("dynamics", k):
+                self.seen[self.n] = True
         out: list[Frame] = [self._Sync(cycle=k), *self.periodic_heartbeat(k)]
         if self.realtime:
             self.setpoints_due = k + 1
+            for p in self.lost:  # the node_lost trace (lockstep marks it at its end-of-cycle watch)
+                self.lost_tr[k, self.peers.index(p)] = 1
         else:
             out += self._setpoints(k + 1)
         return out
@@ -200,7 +228,7 @@ class Supervisor(NodeBase):
         t = self.watch_due
         if self.finished:
             return t
-        if self.realtime:
+        if self.realtime and self.paused_since is None:
             t = min(t, self.t0 + (self.cycle + 1) * self.T)
             if self.setpoints_due >= 0:
                 t = min(t, self.t0 + (self.cycle + SETPOINT_PHASE) * self.T)
@@ -214,7 +242,7 @@ class Supervisor(NodeBase):
             self.watch_due = now + STATS_POLL_S
             return []
         out: list[Frame] = []
-        if self.realtime:
+        if self.realtime and self.paused_since is None:
             if self.setpoints_due >= 0 and now >= self.t0 + (self.cycle + SETPOINT_PHASE) * self.T:
                 out += self._setpoints(self.setpoints_due)
                 self.setpoints_due = -1
@@ -229,9 +257,15 @@ class Supervisor(NodeBase):
             self.watch_due = now + IDLE_S
             if self.realtime:
                 for p, seen in self.peer_seen.items():
-                    if now - seen > self.hb_timeout:
+                    if p not in self.lost and now - seen > self.hb_timeout:
                         self.event(now, "fault", f"{p}: heartbeat lost for {now - seen:.2f} s")
-                        return out + self.stop(now, reason=f"{p} lost", code=STOP_HEARTBEAT)
+                        out += self._lost(p, now)
+                        if self.finished:
+                            return out
+                if self.paused_since is not None and now - self.paused_since > self.pause_timeout:
+                    self.event(now, "fault", f"paused for {now - self.paused_since:.1f} s "
+                                             f"(safety.pause_timeout_s): {sorted(self.lost)} not back")
+                    return out + self.stop(now, reason="pause timed out", code=STOP_HEARTBEAT)
             elif now - self.t_progress > self.stall_timeout:
                 self.event(now, "fault", f"stalled: no cycle completed for {now - self.t_progress:.1f} s "
                                          f"(timing.stall_timeout_s) at cycle {self.cycle}")
@@ -239,13 +273,85 @@ class Supervisor(NodeBase):
         return out
 
     def _heartbeats_lost(self, now: float) -> list[Frame]:
-        """Lockstep, at each release: a peer whose last heartbeat is too many cycles old is lost."""
-        for p, seen in self.peer_seen_cycle.items():
-            if self.cycle - seen > self.hb_timeout_cycles:
-                self.event(now, "fault", f"{p}: heartbeat lost for {self.cycle - seen} cycles "
-                                         f"({(self.cycle - seen) * self.T:.2f} s of run time)")
-                return self.stop(now, reason=f"{p} lost", code=STOP_HEARTBEAT)
-        return []
+        """Lockstep, at the end of each cycle s: a peer whose last heartbeat due before s is too many
+        cycles old is lost (those due before s are in, whatever order the buses delivered them in)."""
+        s, out = self.cycle, []
+        for i, p in enumerate(self.peers):
+            if p not in self.peer_seen_cycle:
+                continue
+            prev, last = self.hb_due[p]
+            seen = last if last < s else prev
+            gone = s - seen > self.hb_timeout_cycles
+            if p in self.lost:
+                if gone:
+                    self.lost_tr[s, i] = 1
+                else:
+                    out += self._back(p, now, f"{p}: heartbeat back")
+                continue
+            if gone:
+                self.lost_tr[s, i] = 1
+                self.event(now, "fault", f"{p}: heartbeat lost for {s - seen} cycles "
+                                         f"({(s - seen) * self.T:.2f} s of run time)")
+                out += self._lost(p, now)
+                if self.finished:
+                    return out
+        return out
+
+    def _lost(self, p: str, now: float) -> list[Frame]:
+        """A peer found lost: say so on the bus (EMCY), then what `safety.on_node_loss` says."""
+        self.lost[p] = self.cycle
+        if self.realtime and 0 <= self.cycle < self.n_cycles:
+            self.lost_tr[self.cycle, self.peers.index(p)] = 1
+        out = [self.emcy(EMCY_NODE_LOST, max(self.cycle, 0), 0, NODE_IDS[p])]
+        if self.policy == "stop":
+            return out + self.stop(now, reason=f"{p} lost", code=STOP_HEARTBEAT)
+        if self.policy == "pause":
+            if not self.realtime and not self.plan.comes_back(p):
+                self.event(now, "fault", f"{p} lost: a pause would wait for ever (it is not restarting)")
+                return out + self.stop(now, reason=f"{p} lost", code=STOP_HEARTBEAT)
+            if self.realtime and self.paused_since is None:
+                self.paused_since = now
+            self.event(now, "run", f"{p} lost: paused until it is back")
+            return out
+        self.event(now, "run", f"{p} lost: continuing degraded")
+        return out
+
+    def _back(self, p: str, now: float, why: str) -> list[Frame]:
+        out: list[Frame] = []
+        if self.lost.pop(p, None) is not None:
+            self.event(now, "run", why)
+            out.append(self.emcy(EMCY_NODE_BACK, max(self.cycle, 0), 0, NODE_IDS[p]))
+        if self.realtime and self.paused_since is not None and not self.lost:
+            # Resume the schedule where it stopped: the next cycle one period from now.
+            self.event(now, "run", f"resumed after a pause of {now - self.paused_since:.2f} s")
+            self.t0 += now - self.paused_since
+            self.paused_since = None
+        return out
+
+    def _end_of_cycle(self, now: float) -> list[Frame]:
+        """Lockstep, cycle complete: the heartbeat watch, then the next release, held while the node
+        that rejoins after it (a restart) is not up yet (its boot-up heartbeat)."""
+        out = self._heartbeats_lost(now)
+        if self.finished:
+            return out
+        nxt = self.cycle + 1
+        node = self.rejoin_at.get(nxt)
+        if node is not None and node not in self.booted:
+            self.held = nxt
+            return out
+        return out + self._resume(nxt, now)
+
+    def _resume(self, nxt: int, now: float) -> list[Frame]:
+        out: list[Frame] = []
+        node = self.rejoin_at.get(nxt)
+        if node is not None:
+            self.booted.discard(node)
+            self.hb_due[node] = [self.cycle, self.cycle]
+            out += self._back(node, now, f"{node}: restarted, rejoins at cycle {nxt + 1}")
+            if not out:
+                self.event(now, "run", f"{node}: restarted, rejoins at cycle {nxt + 1}")
+        self.held = None
+        return out + self._release(nxt, now)
 
     # -- frames -----------------------------------------------------------------
     def on_state(self, f: Frame, now: float) -> list[Frame]:
@@ -293,8 +399,7 @@ class Supervisor(NodeBase):
             return self.stop(now)
         if self.estop is not None and self.cycle >= self.estop[0]:
             return self.stop(now, reason=self.estop[1], code=STOP_SAFE_STATE)
-        lost = self._heartbeats_lost(now)
-        return lost or self._release(self.cycle + 1, now)
+        return self._end_of_cycle(now)
 
     def _limit_stop(self, now: float, j: int, k: int, q: float) -> list[Frame]:
         """E-stop: joint j is within `safety.limit_margin_rad` of a position limit (event kind "limit",
@@ -316,6 +421,24 @@ class Supervisor(NodeBase):
         self.peer_state[peer] = st
         self.peer_seen[peer] = now
         self.peer_seen_cycle[peer] = max(self.cycle, 0)
+        if self.state != "RUN" or self.finished:
+            return []
+        if self.realtime:
+            if st == "FAULT" and peer.startswith("joint_"):
+                # Its safe state, said by its heartbeat: the EMCY that said it first may have been lost.
+                self.event(now, "fault", f"{peer}: heartbeat says FAULT (in its safe state)")
+                return self.stop(now, reason=f"{peer} safe state", code=STOP_SAFE_STATE)
+            return self._back(peer, now, f"{peer}: heartbeat back ({st})") if peer in self.lost else []
+        if st == "BOOT":
+            # A restarted node is up: the held release may go (its heartbeats count from there).
+            self.booted.add(peer)
+            if self.held is not None and self.rejoin_at.get(self.held) == peer:
+                return self._resume(self.held, now)
+            return []
+        s = max(self.cycle, 0)
+        due = max(0, s - (s + NODE_IDS[peer]) % self.hb_every)
+        if due > self.hb_due[peer][1]:
+            self.hb_due[peer] = [self.hb_due[peer][1], due]
         return []
 
     def on_stats(self, f: Frame, now: float) -> list[Frame]:
@@ -351,4 +474,4 @@ class Supervisor(NodeBase):
     def traces(self) -> dict[str, np.ndarray]:
         tr = self.traj
         return {"t": np.asarray(tr.t), "q_d": np.asarray(tr.q), "qd_d": np.asarray(tr.qd), "qdd_d": np.asarray(tr.qdd),
-                "estop": self.stopped}
+                "estop": self.stopped, "node_lost": self.lost_tr}
