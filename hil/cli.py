@@ -1,4 +1,4 @@
-"""The `hil` command: simulate, run, node, bench."""
+"""The `hil` command: simulate, run, node, bench, experiment."""
 
 from __future__ import annotations
 
@@ -111,6 +111,20 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return bench_loop(json_path=args.json, load=args.load, rerun=args.rerun)
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    """`hil experiment NAME`: one of the paper's experiments (hil.experiments); 0 done, 1 a claim fails."""
+    from hil.experiments import EXPERIMENTS
+    from hil.experiments.common import Context, run_experiment
+
+    if args.name not in EXPERIMENTS:
+        raise ConfigError("experiment", f"unknown {args.name!r}; one of {', '.join(EXPERIMENTS)}")
+    if not 1 <= args.jobs <= 8:
+        raise ConfigError("--jobs", f"{args.jobs} outside 1..8")
+    cfg = load_config(args.config)
+    ctx = Context(Path(args.out or f"runs/exp-{args.name}"), cfg, args.engine, args.jobs, args.rerun)
+    return 0 if run_experiment(args.name, ctx).ok else 1
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hil", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -140,6 +154,20 @@ def parser() -> argparse.ArgumentParser:
     n.add_argument("--config", required=True, help="run config (TOML)")
     n.add_argument("--out", default=None, help="folder for this node's traces and statistics")
     n.set_defaults(fn=cmd_node)
+
+    e = sub.add_parser("experiment", help="one of the paper's experiments (docs/paper.md)")
+    e.add_argument("name", help="table2, complex, saturation, claims, ... (hil.experiments.EXPERIMENTS)")
+    e.add_argument("--out", default=None, help="folder for results.json, report.md, the figures and the runs "
+                   "(default runs/exp-NAME)")
+    e.add_argument("--engine", choices=("stack", "simulate"), default="stack",
+                   help="stack: the full multi-process stack, lockstep (the reported results); simulate: the "
+                        "one-process reference (bit-identical, a quick look)")
+    e.add_argument("--config", default=None, help="run config (TOML); default configs/default.toml")
+    e.add_argument("--jobs", type=int, default=2, help="stack runs at once (default 2)")
+    e.add_argument("--rerun", choices=("save", "off"), default=None,
+                   help="save: each run's run.rrd (the default with the stack); off: none (the default with "
+                        "--engine simulate)")
+    e.set_defaults(fn=cmd_experiment)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=("dynamics", "loop"))
