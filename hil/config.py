@@ -20,7 +20,7 @@ from hil.errors import ConfigError, config_error_from_validation
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DEFAULT_CONFIG = CONFIGS / "default.toml"
 SCHEMES = tuple(f"{law}{i}" for law in ("IJC", "CT", "RCT") for i in (1, 2, 3))
-TRAJECTORIES = ("T1", "complex", "step")
+TRAJECTORIES = ("T1", "complex", "step", "sines")
 
 PerJoint = list[float]
 RK4_LIMIT = 2.78  # h * |lambda| beyond which RK4 is unstable
@@ -53,6 +53,32 @@ class TrajectorySection(_Strict):
     # For the step: lock every other joint in the plant, as the paper did.
     step_lock_others: bool = True
     complex_amplitude_rad: PerJoint | None = None
+    # The stepped sine (identification, gain design): on one joint, excite_periods[i] periods of
+    # (excite_velocity_rad_s / w_i) sin(w_i t) at w_i = 2 pi excite_hz[i], one after the other, the
+    # first faded in from rest over excite_lead_periods more; its qdd_d is the excitation.
+    excite_joint: int = Field(1, ge=1, description="1-based")
+    excite_hz: list[float] = Field(default_factory=lambda: [1.0], min_length=1, max_length=64)
+    excite_periods: list[int] = Field(default_factory=lambda: [2], min_length=1, max_length=64)
+    excite_velocity_rad_s: float = Field(0.1, gt=0.0, le=20.0)
+    excite_lead_periods: int = Field(1, ge=0, le=100)
+    excite_lock_others: bool = True
+
+    @model_validator(mode="after")
+    def _excitation(self) -> TrajectorySection:
+        if len(self.excite_periods) != len(self.excite_hz):
+            raise ValueError(f"excite_periods: {len(self.excite_periods)} values for "
+                             f"{len(self.excite_hz)} frequencies in excite_hz")
+        for f in self.excite_hz:
+            if not (math.isfinite(f) and f > 0):
+                raise ValueError(f"excite_hz: {f} must be finite and > 0")
+        for n in self.excite_periods:
+            if not 1 <= n <= 10_000:
+                raise ValueError(f"excite_periods: {n} outside 1..10000")
+        amp = self.excite_velocity_rad_s / (2 * math.pi * min(self.excite_hz))
+        if amp >= 3.1:
+            raise ValueError(f"excite_velocity_rad_s: {self.excite_velocity_rad_s:g} rad/s at "
+                             f"{min(self.excite_hz):g} Hz swings {amp:.3g} rad, outside one encoder revolution")
+        return self
 
     @field_validator("complex_amplitude_rad")
     @classmethod
@@ -289,6 +315,10 @@ class RunConfig(_Strict):
         for key in ("encoder_quantization", "dac_quantization"):
             if self.sim.wire == "dbc" and not getattr(self.plant, key):
                 raise ValueError(f"plant.{key}: false needs sim.wire = 'ideal' (the DBC carries 16-bit integers)")
+        nyquist = 0.5 / self.run.period_s
+        if max(self.trajectory.excite_hz) >= nyquist:
+            raise ValueError(f"trajectory.excite_hz: {max(self.trajectory.excite_hz):g} Hz is not below the "
+                             f"sampling's Nyquist frequency ({nyquist:g} Hz)")
         if self.timing.deadline_us > self.run.period_s * 1e6:
             raise ValueError(
                 f"timing.deadline_us: {self.timing.deadline_us:g} us is longer than the period "
@@ -412,8 +442,10 @@ def check_per_joint(cfg: RunConfig, n: int, J: list[float] | None = None) -> Non
     for j in cfg.plant.locked_joints:
         if not 1 <= j <= n:
             raise ConfigError("plant.locked_joints", f"joint {j} outside 1..{n}")
-    if not 1 <= cfg.trajectory.step_joint <= n:
-        raise ConfigError("trajectory.step_joint", f"joint {cfg.trajectory.step_joint} outside 1..{n}")
+    for key in ("step_joint", "excite_joint"):
+        j = getattr(cfg.trajectory, key)
+        if not 1 <= j <= n:
+            raise ConfigError(f"trajectory.{key}", f"joint {j} outside 1..{n}")
     if J is not None:
         p = cfg.plant
         h = cfg.run.period_s / p.substeps

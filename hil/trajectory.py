@@ -27,7 +27,9 @@ __all__ = [
     "by_name",
     "complex_trajectory",
     "evaluate_via_points",
+    "sine_segments",
     "step",
+    "stepped_sine",
     "t1",
     "via_points",
 ]
@@ -366,15 +368,86 @@ def step(
     return Trajectory(name="step", t=t, q=q, qd=zeros, qdd=zeros, dt=dt)
 
 
+def _fade(t: np.ndarray, lead_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The quintic fade-in 10x^3 - 15x^4 + 6x^5 over [0, lead_s] and its two time derivatives: 0
+    with zero slope and curvature at t = 0, exactly 1 from lead_s on."""
+    x = np.clip(t / lead_s, 0.0, 1.0) if lead_s > 0.0 else np.ones_like(t)
+    w = x**3 * (10.0 - 15.0 * x + 6.0 * x * x)
+    if lead_s <= 0.0:
+        return w, 0.0 * w, 0.0 * w
+    w1 = 30.0 * x * x * (1.0 - x) ** 2 / lead_s
+    w2 = 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x) / lead_s**2
+    return w, w1, w2
+
+
+def stepped_sine(
+    n_joints: int = 6,
+    joint: int = 0,
+    hz: Sequence[float] = (1.0,),
+    periods: Sequence[int] = (2,),
+    velocity: float = 0.1,
+    lead_periods: int = 1,
+    dt: float = 0.002,
+) -> Trajectory:
+    """Sinusoids on ``joint`` (0-based), one frequency after the other; every other joint holds 0.
+
+    Segment i is (velocity / w_i) sin(w_i tau) for ``periods[i]`` whole periods, w_i = 2 pi hz[i].
+    One velocity amplitude for all makes the path smooth where segments meet: each ends and the
+    next begins at q = 0, qd = velocity, qdd = 0, so position, velocity and acceleration are
+    continuous. The first segment is longer by ``lead_periods`` periods, over which it fades in
+    from rest (quintic), so the path starts at rest at 0 and an ideal 1/(J s^2) driven by its
+    qdd_d follows it exactly. Made for identification (hil.experiments.identify): under IJC3 with
+    kp = kv = 0 the torque command is J qdd_d, open loop.
+    """
+    joint = _check_joint(joint, n_joints)
+    dt = _check_dt(dt)
+    f = np.asarray(hz, dtype=np.float64)
+    n = np.asarray(periods)
+    if f.ndim != 1 or f.size == 0 or f.shape != n.shape:
+        raise ValueError(f"hz and periods must be 1-D of the same non-zero length, got {f.shape}, {n.shape}")
+    if not (np.all(np.isfinite(f)) and np.all(f > 0) and np.all(n >= 1) and lead_periods >= 0):
+        raise ValueError("hz must be positive and finite, periods >= 1, lead_periods >= 0")
+    if not np.isfinite(velocity):
+        raise ValueError(f"velocity must be finite, got {velocity!r}")
+    lengths = n / f
+    lengths[0] += lead_periods / f[0]
+    starts = np.concatenate([[0.0], np.cumsum(lengths)])
+    t = _sample_times(float(starts[-1]), dt)
+    seg = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, f.size - 1)
+    w = 2.0 * np.pi * f[seg]
+    ph = w * (t - starts[seg])
+    m = velocity / w * np.sin(ph)
+    m1 = velocity * np.cos(ph)
+    m2 = -velocity * w * np.sin(ph)
+    g, g1, g2 = _fade(t, lead_periods / f[0])
+    q = np.zeros((t.size, n_joints))
+    qd = np.zeros_like(q)
+    qdd = np.zeros_like(q)
+    q[:, joint] = g * m
+    qd[:, joint] = g1 * m + g * m1
+    qdd[:, joint] = g2 * m + 2.0 * g1 * m1 + g * m2
+    return Trajectory(name="sines", t=t, q=q, qd=qd, qdd=qdd, dt=dt)
+
+
+def sine_segments(hz: Sequence[float], periods: Sequence[int], lead_periods: int) -> np.ndarray:
+    """Start and end time (s) of each segment's full-amplitude periods in :func:`stepped_sine`."""
+    f = np.asarray(hz, dtype=np.float64)
+    lengths = np.asarray(periods) / f
+    lengths[0] += lead_periods / f[0]
+    ends = np.cumsum(lengths)
+    return np.stack([ends - np.asarray(periods) / f, ends], axis=1)
+
+
 _BUILDERS: dict[str, Callable[..., Trajectory]] = {
     "T1": t1,
     "complex": complex_trajectory,
     "step": step,
+    "sines": stepped_sine,
 }
 
 
 def by_name(name: str, n_joints: int = 6, dt: float = 0.002, **params: object) -> Trajectory:
-    """Build a trajectory by name: "T1", "complex" or "step" (case-insensitive).
+    """Build a trajectory by name: "T1", "complex", "step" or "sines" (case-insensitive).
 
     Extra keyword arguments go to the builder (e.g. ``joint=``, ``amplitude=``).
     """

@@ -25,15 +25,21 @@ def make_trajectory(cfg: RunConfig, n: int) -> Trajectory:
     if name == "step":
         return by_name("step", n, dt, joint=tc.step_joint - 1, amplitude=tc.step_amplitude_rad,
                        duration_s=tc.step_duration_s)
+    if name == "sines":
+        return by_name("sines", n, dt, joint=tc.excite_joint - 1, hz=tc.excite_hz, periods=tc.excite_periods,
+                       velocity=tc.excite_velocity_rad_s, lead_periods=tc.excite_lead_periods)
     if name == "complex":
         return by_name("complex", n, dt, amplitude=tc.complex_amplitude_rad)
     return by_name(name, n, dt)
 
 
 def effective_config(cfg: RunConfig, n: int) -> RunConfig:
-    """Apply what a trajectory implies (the step locks the other joints in the plant)."""
-    if cfg.run.trajectory == "step" and cfg.trajectory.step_lock_others and not cfg.plant.locked_joints:
-        others = [j for j in range(1, n + 1) if j != cfg.trajectory.step_joint]
+    """Apply what a trajectory implies (the step and the stepped sine lock the other joints in the plant)."""
+    tc = cfg.trajectory
+    moving = {"step": (tc.step_joint, tc.step_lock_others),
+              "sines": (tc.excite_joint, tc.excite_lock_others)}.get(cfg.run.trajectory)
+    if moving is not None and moving[1] and not cfg.plant.locked_joints:
+        others = [j for j in range(1, n + 1) if j != moving[0]]
         return cfg.with_overrides(plant={"locked_joints": others})
     return cfg
 
