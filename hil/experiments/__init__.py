@@ -12,6 +12,7 @@ from types import ModuleType
 # name -> module; each experiment adds its line when its module lands.
 EXPERIMENTS: dict[str, str] = {
     "identify": "hil.experiments.identify",
+    "step": "hil.experiments.step",
 }
 
 
