@@ -13,6 +13,7 @@ from types import ModuleType
 EXPERIMENTS: dict[str, str] = {
     "identify": "hil.experiments.identify",
     "step": "hil.experiments.step",
+    "gains": "hil.experiments.gains",
 }
 
 
