@@ -8,7 +8,7 @@ encoder's own: the count difference over 2 ms, quantized to 2 pi / 65536 / T = 0
 joint at rest keeps its count and measures exactly 0 (nothing to excite), so the joint is moved
 slowly, a 2 Hz sine of 0.3 rad/s (IJC3 with kp = 0: the feedforward J qdd_d moves it, kv damps
 it), which makes the count change and the estimate carry its quantization noise. kv is raised by
-factors of 2 from 10, then the last step is halved three times (bisection on a log scale).
+factors of 2 from 20, then the last step is bisected twice on a log scale (to within 19 %).
 
 Detection: from each run's traces, the link's true velocity over each period (the plant's
 q_true differences) and the measurement noise n = qd_est - that velocity; above F_CUT_HZ
@@ -39,10 +39,10 @@ from hil.control.gains import design_from_kv_max
 from hil.experiments.common import Context, Outcome, md_table, overrides, pyplot
 from hil.plant.model import true_arm
 
-KV_START = 10.0
+KV_START = 20.0
 KV_FACTOR = 2.0
 KV_TOP = 1280.0  # beyond the rigid sampling limit (~1000): something always trips by here
-BISECTIONS = 3  # the last factor of 2 halved three times: kv_max to 2^(1/8) = 9 %
+BISECTIONS = 2  # the last factor of 2 quartered: kv_max to within 2^(1/4) = 19 %
 F_CUT_HZ = 40.0  # above every Table 1 velocity loop's bandwidth (110 rad/s = 17.5 Hz)
 THRESHOLD = 1.0
 SINE_HZ = 2.0
