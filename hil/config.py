@@ -96,6 +96,8 @@ class ControllerSection(_Strict):
     # Override Table 1's gains (per joint); omitted = Table 1 from the drive config.
     kp: PerJoint | None = None
     kv: PerJoint | None = None
+    # The gain-design sweep: kv doubles every this many seconds of the run (0 = constant kv).
+    kv_doubling_s: float = Field(0.0, ge=0.0, le=3600.0)
 
     @field_validator("kp", "kv")
     @classmethod

@@ -479,3 +479,20 @@ def test_a_babbling_node_in_lockstep_equals_the_reference(stack_runner, tmp_path
     emcy = [sig for _, sig in of(ctrl, "EMCY_JOINT_1")]
     assert [(sig["code"], sig["cycle"]) for sig in emcy] == [(1, 30), (2, 34)]  # miss streak, then safe state
     assert of(ctrl, "RUN_CONTROL")[-2][1]["command"] == 3  # STOP, then SHUTDOWN
+
+
+def test_open_loop_stepped_sine_in_lockstep_equals_the_reference(stack_runner, tmp_path: Path) -> None:
+    # The identification's excitation (hil.experiments.identify): IJC3 with kp = 0 on joint 5, the others
+    # locked, the torque command J qdd_d of the trajectory "sines"; with the gain sweep's kv turned up during
+    # the run (hil.experiments.gains: controller.kv_doubling_s).
+    out = tmp_path / "sines"
+    over = {"run.trajectory": "sines", "run.scheme": "IJC3", "run.seed": 3, "trajectory.excite_joint": 5,
+            "trajectory.excite_hz": [10.0, 5.0], "trajectory.excite_periods": [1, 1],
+            "trajectory.excite_velocity_rad_s": 0.3, "controller.kp": [0.0] * 6, "controller.kv": [2.0] * 6,
+            "controller.kv_doubling_s": 0.1}
+    rc, s = stack_runner(over, out)
+    assert rc == 0, _diag(out)
+    assert s["trajectory"] == "sines" and s["cycles"] == 201  # 0.1 s fade-in, 0.1 s at 10 Hz, 0.2 s at 5 Hz, the end
+    got = assert_equals_reference(out)
+    assert np.all(got["q_true"][:, [0, 1, 2, 3, 5]] == 0.0)  # locked
+    assert np.max(np.abs(got["q_true"][:, 4])) > 1e-3

@@ -3,26 +3,30 @@
 1. kp = 0. 2. Raise kv until the velocity-measurement noise excites the unmodeled high-frequency
 dynamics: that is kv_max. 3. kv = 0.8 kv_max. 4. kp = kv^2 / 4 (critical damping).
 
-How it is run here. Each joint in turn, the others locked. The velocity measurement's noise is the
-encoder's own: the count difference over 2 ms, quantized to 2 pi / 65536 / T = 0.048 rad/s. A
-joint at rest keeps its count and measures exactly 0 (nothing to excite), so the joint is moved
-slowly, a 2 Hz sine of 0.3 rad/s (IJC3 with kp = 0: the feedforward J qdd_d moves it, kv damps
-it), which makes the count change and the estimate carry its quantization noise. kv is raised by
-factors of 2 from 20, then the last step is bisected twice on a log scale (to within 19 %).
+How it is run here. Each joint in turn, the others locked, in one run whose kv knob is turned up
+as it goes (`controller.kv_doubling_s`: kv doubles every KV_DOUBLING_S, from KV_START at the end
+of the fade-in to beyond KV_TOP): the engineer's procedure, and one run per joint instead of a
+sweep of runs. The velocity measurement's noise is the encoder's own: the count difference over
+2 ms, quantized to 2 pi / 65536 / T = 0.048 rad/s. A joint at rest keeps its count and measures
+exactly 0 (nothing to excite), so the joint is moved slowly, a 2 Hz sine of 0.3 rad/s (IJC3 with
+kp = 0: the feedforward J qdd_d moves it, kv damps it), which makes the count change and the
+estimate carry its quantization noise.
 
-Detection: from each run's traces, the link's true velocity over each period (the plant's
-q_true differences) and the measurement noise n = qd_est - that velocity; above F_CUT_HZ
-(Hann-windowed, after the fade-in) the energy of the link's motion (less the commanded qd_d) is
-compared with the noise's. The noise "excites the high-frequency dynamics" once the link's
-vibration there is as large as the noise driving it (ratio >= 1). Below that point the ratio grows
-about in proportion to kv; at it, the loop closed through the amplifier lag, the structural mode
-and the sampling delay has no gain margin left, and the ratio jumps by an order of magnitude.
+Detection, in windows of WINDOW samples (half-overlapping) along the run: the link's true velocity
+over each period (the plant's q_true differences) and the measurement noise n = qd_est - that
+velocity; above F_CUT_HZ (Hann window) the energy of the link's motion (less the commanded qd_d)
+is compared with the noise's. The noise "excites the high-frequency dynamics" once the link's
+vibration there is as large as the noise driving it (ratio >= 1), or once the torque command
+saturates (a loop gone unstable on a mode below F_CUT_HZ). kv_max is the knob's value at the
+centre of that window. Below it the ratio grows about in proportion to kv; at it, the loop closed
+through the amplifier lag, the structural mode and the sampling delay has no gain margin left,
+and the ratio jumps by an order of magnitude.
 
-The same kv_max on the rigid plant (no lag, no mode) is run too: it does not trip there, so what
-the procedure finds is the unmodeled dynamics, not the sampling limit (about 2 / T = 1000 1/s).
-The linearized loop's stability limit is computed beside it (`kv_limit`) from the plant's mode,
-lag, inertia and viscous friction, which explains the number; and the mode frequency that would
-put 0.8 kv_max on Table 1's kv is given (`mode_for_kv`).
+The same ramp on the rigid plant (no lag, no mode) trips only near the sampling limit (about
+2 / T = 1000 1/s), so what the procedure finds with the modes is the modes. The linearized loop's
+stability limit is computed beside it (`kv_limit`) from the plant's mode, lag, inertia and viscous
+friction, which explains the number; and the mode frequency that would put 0.8 kv_max on Table
+1's kv is given (`mode_for_kv`).
 """
 
 from __future__ import annotations
@@ -39,24 +43,30 @@ from hil.control.gains import design_from_kv_max
 from hil.experiments.common import Context, Outcome, md_table, overrides, pyplot
 from hil.plant.model import true_arm
 
-KV_START = 20.0
-KV_FACTOR = 2.0
-KV_TOP = 1280.0  # beyond the rigid sampling limit (~1000): something always trips by here
-BISECTIONS = 2  # the last factor of 2 quartered: kv_max to within 2^(1/4) = 19 %
+KV_START = 10.0  # 1/s, at the end of the fade-in
+KV_DOUBLING_S = 0.5
+KV_TOP = 1280.0  # beyond the rigid sampling limit (~1000): the ramp goes on to here
 F_CUT_HZ = 40.0  # above every Table 1 velocity loop's bandwidth (110 rad/s = 17.5 Hz)
 THRESHOLD = 1.0
+WINDOW = 64  # samples: 0.128 s, kv rises 19 % over one
 SINE_HZ = 2.0
 SINE_VELOCITY = 0.3  # rad/s
 FRACTION = 0.8
+SATURATED = 0.99  # of the torque limit
 
 
-def sweep_config(base: RunConfig, n: int, joint: int, kv: float, rigid: bool = False) -> RunConfig:
-    """Joint `joint` moved slowly under IJC3 with kp = 0 and this kv, the others locked."""
+def ramp_config(base: RunConfig, n: int, joint: int, rigid: bool = False, kv_start: float = KV_START,
+                kv_top: float = KV_TOP) -> RunConfig:
+    """Joint `joint` moved slowly under IJC3 with kp = 0 and kv doubling every KV_DOUBLING_S, from
+    kv_start at the end of the fade-in to kv_top; the others locked."""
+    lead = 1.0 / SINE_HZ
+    periods = math.ceil(math.log2(kv_top / kv_start) * KV_DOUBLING_S * SINE_HZ)
+    kv0 = kv_start / 2 ** (lead / KV_DOUBLING_S)
     changes: dict[str, Any] = {
         "run.scheme": "IJC3", "run.trajectory": "sines",
-        "trajectory.excite_joint": joint, "trajectory.excite_hz": [SINE_HZ], "trajectory.excite_periods": [1],
+        "trajectory.excite_joint": joint, "trajectory.excite_hz": [SINE_HZ], "trajectory.excite_periods": [periods],
         "trajectory.excite_lead_periods": 1, "trajectory.excite_velocity_rad_s": SINE_VELOCITY,
-        "controller.kp": [0.0] * n, "controller.kv": [float(kv)] * n,
+        "controller.kp": [0.0] * n, "controller.kv": [kv0] * n, "controller.kv_doubling_s": KV_DOUBLING_S,
         # An unstable loop saturates its torque; the run is there to see that, not to be stopped.
         "safety.following_error_rad": [3.0] * n,
     }
@@ -73,21 +83,46 @@ def _hf_energy(x: np.ndarray, T: float, f_cut: float) -> float:
     return float(np.sum(np.abs(X[f >= f_cut]) ** 2))
 
 
-def excitation_ratio(q_true: np.ndarray, qd_est: np.ndarray, qd_d: np.ndarray, T: float, start: int,
-                     f_cut: float = F_CUT_HZ) -> float:
-    """RMS above f_cut of the link's own velocity (less the commanded one) over the RMS there of the
-    velocity-measurement noise, from cycle `start` on. q_true[k] is the true angle at cycle k."""
+def excitation_ratios(q_true: np.ndarray, qd_est: np.ndarray, qd_d: np.ndarray, T: float, start: int,
+                      window: int = WINDOW, f_cut: float = F_CUT_HZ) -> tuple[np.ndarray, np.ndarray]:
+    """Per half-overlapping window from cycle `start` on: its centre (cycle) and the RMS above f_cut
+    of the link's own velocity (less the commanded one) over the RMS there of the velocity
+    measurement's noise. q_true[k] is the true angle at cycle k."""
     n = qd_est.size
     v = np.concatenate([[0.0], np.diff(q_true[:n]) / T])  # the link's mean velocity over each period
-    noise = qd_est - v
-    s = slice(start, n)
-    return math.sqrt(_hf_energy(v[s] - qd_d[s], T, f_cut) / max(_hf_energy(noise[s], T, f_cut), 1e-300))
+    noise, resid = qd_est - v, v - qd_d
+    centres, ratios = [], []
+    for a in range(start, n - window + 1, window // 2):
+        s = slice(a, a + window)
+        e_n = _hf_energy(noise[s], T, f_cut)
+        e_v = _hf_energy(resid[s], T, f_cut)
+        centres.append(a + window // 2)
+        ratios.append(math.sqrt(e_v / e_n) if e_n > 0 else (math.inf if e_v > 0 else 0.0))
+    return np.asarray(centres), np.asarray(ratios)
 
 
-def ratio_of(run: Any, joint: int, T: float) -> float:
-    a = run.arrays
-    j = joint - 1
-    return excitation_ratio(a["q_true"][:, j], a["qd_est"][:, j], a["qd_d"][:, j], T, round(1 / SINE_HZ / T))
+def detect(run: Any, joint: int, limit: float) -> dict[str, Any]:
+    """Where along a ramp run the noise excites the high-frequency dynamics: the knob's kv there,
+    and the ratio along the run."""
+    cfg = run.config
+    T, c = cfg.run.period_s, cfg.controller
+    a, j = run.arrays, joint - 1
+    start = round(1 / SINE_HZ / T)
+
+    def kv_at(k: np.ndarray | int) -> np.ndarray:
+        return c.kv[j] * 2.0 ** (np.asarray(k) * T / c.kv_doubling_s)
+
+    centres, ratios = excitation_ratios(a["q_true"][:, j], a["qd_est"][:, j], a["qd_d"][:, j], T, start)
+    tau = a["tau_cmd"][:, j]
+    sat = np.flatnonzero(~np.isfinite(tau[start:]) | (np.abs(tau[start:]) >= SATURATED * limit))
+    hit = np.flatnonzero(ratios >= THRESHOLD)
+    k_ratio = int(centres[hit[0]]) if hit.size else None
+    k_sat = int(start + sat[0]) if sat.size else None
+    ks = [k for k in (k_ratio, k_sat) if k is not None]
+    k = min(ks) if ks else None
+    return {"kv_max": float(kv_at(k)) if k is not None else math.nan, "cycle": k,
+            "by": None if k is None else ("saturation" if k == k_sat else "vibration"),
+            "kv": kv_at(centres).tolist(), "ratio": [min(float(r), 1e9) for r in ratios]}
 
 
 # -- the linearized loop: why kv_max is where it is -----------------------------------------------------
@@ -181,44 +216,17 @@ def linear_analysis(base: RunConfig, arm: ArmModel, kv_table: list[float]) -> di
 
 # -- the experiment -------------------------------------------------------------------------------------
 
-def gains(ctx: Context, joints: list[int] | None = None, kv_start: float = KV_START, kv_top: float = KV_TOP,
-          bisections: int = BISECTIONS) -> Outcome:
+def gains(ctx: Context, joints: list[int] | None = None, kv_start: float = KV_START,
+          kv_top: float = KV_TOP) -> Outcome:
     arm = load_arm(ctx.base.drive_path)
-    n, T = arm.n, ctx.base.run.period_s
+    n = arm.n
     joints = joints or list(range(1, n + 1))
-    tried: dict[int, list[tuple[float, float]]] = {j: [] for j in joints}  # (kv, ratio)
-    bracket: dict[int, tuple[float, float]] = {}  # (highest quiet kv, lowest tripped kv)
-    level = {j: kv_start for j in joints}
-    # Raise kv by KV_FACTOR until it trips (all joints' runs of a round at once).
-    while True:
-        todo = [j for j in joints if j not in bracket and level[j] <= kv_top]
-        if not todo:
-            break
-        runs = ctx.run_many([(f"j{j}_kv{level[j]:.4g}", sweep_config(ctx.base, n, j, level[j])) for j in todo])
-        for j in todo:
-            r = ratio_of(runs[f"j{j}_kv{level[j]:.4g}"], j, T)
-            tried[j].append((level[j], r))
-            if r >= THRESHOLD:
-                bracket[j] = (level[j] / KV_FACTOR if len(tried[j]) > 1 else 0.0, level[j])
-            else:
-                level[j] *= KV_FACTOR
-    # Bisect the last step on a log scale.
-    for _ in range(bisections):
-        todo = [j for j in bracket if bracket[j][0] > 0]
-        if not todo:
-            break
-        mids = {j: math.sqrt(bracket[j][0] * bracket[j][1]) for j in todo}
-        runs = ctx.run_many([(f"j{j}_kv{mids[j]:.4g}", sweep_config(ctx.base, n, j, mids[j])) for j in todo])
-        for j in todo:
-            r = ratio_of(runs[f"j{j}_kv{mids[j]:.4g}"], j, T)
-            tried[j].append((mids[j], r))
-            bracket[j] = (bracket[j][0], mids[j]) if r >= THRESHOLD else (mids[j], bracket[j][1])
-    kv_max = {j: bracket[j][1] if j in bracket else math.nan for j in joints}
-    # The same kv on the rigid plant: does it trip there too?
-    found = [j for j in joints if j in bracket]
-    rigid_runs = ctx.run_many([(f"j{j}_rigid_kv{kv_max[j]:.4g}", sweep_config(ctx.base, n, j, kv_max[j], True))
-                               for j in found])
-    rigid = {j: ratio_of(rigid_runs[f"j{j}_rigid_kv{kv_max[j]:.4g}"], j, T) for j in found}
+    lim = {j: float(arm.torque_limit[j - 1]) for j in joints}
+    jobs = [(f"joint{j}", ramp_config(ctx.base, n, j, False, kv_start, kv_top)) for j in joints]
+    jobs += [(f"joint{j}_rigid", ramp_config(ctx.base, n, j, True, kv_start, kv_top)) for j in joints]
+    runs = ctx.run_many(jobs)
+    found = {j: detect(runs[f"joint{j}"], j, lim[j]) for j in joints}
+    rigid = {j: detect(runs[f"joint{j}_rigid"], j, lim[j]) for j in joints}
     kv_table = [float(x) for x in arm.kv]
     kp_table = [float(x) for x in arm.kp]
     lin = linear_analysis(ctx.base, arm, kv_table)
@@ -226,49 +234,57 @@ def gains(ctx: Context, joints: list[int] | None = None, kv_start: float = KV_ST
     rows = []
     for j in joints:
         i = j - 1
-        kp_d, kv_d = (float(x) for x in design_from_kv_max(kv_max[j], FRACTION))
+        kv_max = found[j]["kv_max"]
+        kp_d, kv_d = (float(x) for x in design_from_kv_max(kv_max, FRACTION))
         per_joint[str(j)] = {
-            "kv_max": kv_max[j], "bracket": list(bracket.get(j, (math.nan, math.nan))),
-            "kv": kv_d, "kp": kp_d, "kv_table1": kv_table[i], "kp_table1": kp_table[i],
-            "kv_over_table1": kv_d / kv_table[i], "ratio_rigid_at_kv_max": rigid.get(j),
+            "kv_max": kv_max, "detected_by": found[j]["by"], "kv": kv_d, "kp": kp_d,
+            "kv_table1": kv_table[i], "kp_table1": kp_table[i], "kv_over_table1": kv_d / kv_table[i],
+            "kv_max_rigid": rigid[j]["kv_max"], "rigid_detected_by": rigid[j]["by"],
             "kv_limit_linear": lin["kv_limit"][i], "kv_limit_rigid_linear": lin["kv_limit_rigid"][i],
             "mode_hz": ctx.base.plant.mode_hz[i], "mode_damping": ctx.base.plant.mode_damping[i],
             "mode_hz_for_table1": lin["mode_hz_for_table1"][i],
-            "sweep": [{"kv": kv, "ratio": r} for kv, r in tried[j]],
+            "ramp": {"kv": found[j]["kv"], "ratio": found[j]["ratio"]},
+            "ramp_rigid": {"kv": rigid[j]["kv"], "ratio": rigid[j]["ratio"]},
         }
-        rows.append([j, f"{kv_max[j]:.4g}", f"{kv_d:.4g}", f"{kp_d:.4g}", f"{kv_table[i]:g}", f"{kp_table[i]:g}",
-                     f"{kv_d / kv_table[i]:.2f}", "-" if j not in rigid else f"{rigid[j]:.2f}",
-                     f"{lin['kv_limit'][i]:.4g}", f"{lin['kv_limit_rigid'][i]:.4g}",
-                     f"{ctx.base.plant.mode_hz[i]:g} Hz", f"{lin['mode_hz_for_table1'][i]:.3g} Hz"])
-    fig = _plot(ctx, tried, kv_table)
+        rows.append([j, _kv(kv_max), _kv(kv_d), _kv(kp_d), f"{kv_table[i]:g}", f"{kp_table[i]:g}",
+                     f"{kv_d / kv_table[i]:.2f}", _kv(rigid[j]["kv_max"]), f"{lin['kv_limit'][i]:.4g}",
+                     f"{lin['kv_limit_rigid'][i]:.4g}", f"{ctx.base.plant.mode_hz[i]:g} Hz",
+                     f"{lin['mode_hz_for_table1'][i]:.3g} Hz"])
+    fig = _plot(ctx, per_joint, kv_table)
     table = md_table(["joint", "kv_max (found)", "kv = 0.8 kv_max", "kp = kv^2/4", "Table 1 kv", "Table 1 kp",
-                      "kv / Table 1", "ratio on the rigid plant at kv_max", "linear stability limit",
-                      "same, rigid", "mode now", "mode for Table 1's kv (same damping)"], rows)
+                      "kv / Table 1", "kv_max, rigid plant", "linear stability limit", "same, rigid",
+                      "mode now", "mode for Table 1's kv (same damping)"], rows)
     near = all(0.67 <= p["kv_over_table1"] <= 1.5 for p in per_joint.values())
-    results = {"procedure": {"kv_start": kv_start, "factor": KV_FACTOR, "bisections": bisections,
-                             "f_cut_hz": F_CUT_HZ, "threshold": THRESHOLD, "fraction": FRACTION,
-                             "sine_hz": SINE_HZ, "sine_velocity_rad_s": SINE_VELOCITY},
+    results = {"procedure": {"kv_start": kv_start, "kv_top": kv_top, "kv_doubling_s": KV_DOUBLING_S,
+                             "window_cycles": WINDOW, "f_cut_hz": F_CUT_HZ, "threshold": THRESHOLD,
+                             "fraction": FRACTION, "sine_hz": SINE_HZ, "sine_velocity_rad_s": SINE_VELOCITY},
                "near_table1": near, "joints": per_joint}
     return Outcome(results, _report(table, fig, per_joint, near), [fig])
+
+
+def _kv(x: float) -> str:
+    return "not found" if not math.isfinite(x) else f"{x:.4g}"
 
 
 def run(ctx: Context) -> Outcome:
     return gains(ctx)
 
 
-def _plot(ctx: Context, tried: dict[int, list[tuple[float, float]]], kv_table: list[float]) -> Any:
+
+def _plot(ctx: Context, per_joint: dict[str, Any], kv_table: list[float]) -> Any:
     plt = pyplot()
-    fig, ax = plt.subplots(figsize=(7.0, 4.4))
-    for j, pts in tried.items():
-        pts = sorted(pts)
+    fig, ax = plt.subplots(figsize=(7.0, 4.6))
+    for key, p in per_joint.items():
+        j = int(key)
         c = f"C{j - 1}"
-        ax.loglog([p[0] for p in pts], [p[1] for p in pts], "o-", color=c, ms=4, label=f"joint {j}")
-        ax.axvline(kv_table[j - 1] / FRACTION, color=c, ls=":", lw=1)
+        ax.loglog(p["ramp"]["kv"], np.minimum(p["ramp"]["ratio"], 1e3), "-", color=c, lw=1.2, label=f"joint {j}")
+        ax.loglog(p["ramp_rigid"]["kv"], np.minimum(p["ramp_rigid"]["ratio"], 1e3), ":", color=c, lw=1)
+        ax.axvline(kv_table[j - 1] / FRACTION, color=c, ls="--", lw=0.8)
     ax.axhline(THRESHOLD, color="k", lw=1)
-    ax.set_xlabel("kv (1/s), kp = 0")
+    ax.set_xlabel("kv (1/s), kp = 0, turned up during the run")
     ax.set_ylabel(f"link vibration / velocity noise above {F_CUT_HZ:g} Hz")
     ax.set_title("raising kv: where the noise excites the unmodeled dynamics\n"
-                 "(dotted: Table 1's kv / 0.8, where the paper's kv_max was)")
+                 "(dotted: the rigid plant; dashed: Table 1's kv / 0.8, the paper's kv_max)", fontsize=9)
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
@@ -279,42 +295,45 @@ def _plot(ctx: Context, tried: dict[int, list[tuple[float, float]]], kv_table: l
 
 
 def _report(table: str, fig: Any, per_joint: dict[str, Any], near: bool) -> str:
-    ratios = ", ".join(f"{p['kv_over_table1']:.1f}" for p in per_joint.values())
+    p = list(per_joint.values())
+    ratios = ", ".join(f"{x['kv_over_table1']:.1f}" for x in p)
     verdict = ("The procedure lands within a factor 1.5 of Table 1's kv on every joint." if near else
                f"**The procedure does not land near Table 1's kv**: the designed kv is {ratios} times Table 1's "
                "(joints in order).")
+    trip = [x["kv_max"] / x["kv_limit_linear"] for x in p if math.isfinite(x["kv_max"])]
+    over = [x["kv_limit_linear"] / (x["kv_table1"] / FRACTION) for x in p]
+    rig = [x["kv_max_rigid"] / x["kv_max"] for x in p if math.isfinite(x["kv_max"])]
+    span = f"{100 * min(trip):.0f}-{100 * max(trip):.0f} %" if trip else "-"
+    rig_span = (f"{min(rig):.1f}-{max(rig):.1f} times higher" if rig and all(math.isfinite(r) for r in rig)
+                else "higher, or not at all below the top of the ramp,")
     return f"""## Gain design (the paper's section 4) on the emulated arm
 
-kp = 0; kv raised by factors of {KV_FACTOR:g} from {KV_START:g} 1/s, each joint alone (the others locked) while it
-moves slowly (a {SINE_HZ:g} Hz sine at {SINE_VELOCITY:g} rad/s: at rest the encoder count does not change and the
-velocity estimate carries no noise at all), then the last step bisected {BISECTIONS} times. The noise
+kp = 0; kv turned up during one run per joint (doubling every {KV_DOUBLING_S:g} s from {KV_START:g} 1/s), each joint
+alone (the others locked) while it moves slowly (a {SINE_HZ:g} Hz sine at {SINE_VELOCITY:g} rad/s: at rest the encoder
+count does not change and the velocity estimate carries no noise at all). The noise
 "excites the high-frequency dynamics" once the link's own vibration above {F_CUT_HZ:g} Hz (from the
 plant's true angle) is as large as the velocity-measurement noise there (the count difference
-less the true velocity). Then kv = {FRACTION:g} kv_max and kp = kv^2/4.
+less the true velocity), in windows of {WINDOW} cycles, or once the torque saturates. kv_max is the
+knob's value there. Then kv = {FRACTION:g} kv_max and kp = kv^2/4.
 
 {table}
 {verdict}
 
 **The mechanism.** The noise is the encoder quantum differenced over one period, 0.048 rad/s,
-broadband up to 250 Hz; kv turns it into a torque J kv n. Below kv_max the loop attenuates it and
-the link's vibration grows in proportion to kv (the figure's straight lines). At kv_max the loop
-closed through the amplifier lag, the structural mode and the sampling delay has no gain margin
-left: the ratio jumps by an order of magnitude and the torque saturates. The linearized loop's
-stability limit (column "linear stability limit", from the plant's mode, lag, inertia and
-viscous friction, without quantization) agrees with what the sweep found, and the same kv on the
-rigid plant (no lag, no mode) stays quiet: its only limit is the sampling, near 2/T = 1000 1/s.
-So the modes, and nothing else, set kv_max.
+broadband up to 250 Hz; kv turns it into a torque J kv n. Below kv_max the link's vibration grows
+about in proportion to kv (the figure's straight lines). Near the loop's stability limit, closed
+through the amplifier lag, the structural mode and the sampling delay, the ratio jumps by an order
+of magnitude and the torque saturates. The sweep trips at {span} of the linearized loop's limit
+(column "linear stability limit": the plant's mode, lag, inertia and viscous friction, without
+quantization; kv rises {100 * (2 ** (WINDOW * 0.002 / KV_DOUBLING_S) - 1):.0f} % over one window). The same ramp on the
+rigid plant (no lag, no mode) trips {rig_span}: its only limit is the sampling, near
+2/T = 1000 1/s. So the unmodeled dynamics set kv_max.
 
 **Against Table 1.** A mode at f with damping zeta limits kv to roughly 2 zeta (2 pi f) times a
 phase factor (the loop's phase crossover lies below the mode, where the half-sample delays of the
-zero-order hold and the difference eat 60-150 degrees). The default modes (80-220 Hz, zeta 0.1)
-put that limit 5-12 times above Table 1's kv / 0.8; the last column gives the mode frequency
-(same damping) that would put 0.8 kv_max on Table 1's kv. For joints 1 and 2 that is about
-13-15 Hz, which would show in the identification's 0.1-10 Hz band (the paper saw a clean
-1/(J s^2) there), so the paper's kv were not set by a mode of this kind alone: on the real arm the
-limit was met earlier (the paper stopped when the noise was seen to excite the structure, not at
-instability, and its velocity noise was probably larger than the quantum). Table 1's gains are
-stable on the emulated arm with a margin of 5-12 in kv: that is why every scheme is stable there.
+zero-order hold and of the difference take 60-150 degrees). The plant's modes put that limit
+{min(over):.1f}-{max(over):.1f} times above Table 1's kv / {FRACTION:g}; the last column gives the mode frequency (same
+damping) that would put {FRACTION:g} kv_max on Table 1's kv (docs/paper/gains.md discusses it).
 
 ![gain sweep]({fig.name})
 """

@@ -34,6 +34,10 @@ class JointCtrl(NodeBase):
         self.T = cfg.run.period_s
         self.kp = float(cfg.controller.kp[j] if cfg.controller.kp else arm.kp[j])
         self.kv = float(cfg.controller.kv[j] if cfg.controller.kv else arm.kv[j])
+        # The gain-design sweep (hil experiment gains) turns the kv knob up during the run: kv doubles
+        # every kv_doubling_s; 0 keeps it constant. Per cycle: one exp2, no allocation.
+        dbl = cfg.controller.kv_doubling_s
+        self.kv_rate = self.T / dbl if dbl > 0 else 0.0
         self.J = float(arm.J[j])
         self.cpr = int(arm.encoder_counts[j])
         self.fs = float(arm.dac_full_scale[j])
@@ -183,7 +187,8 @@ class JointCtrl(NodeBase):
             self.prev_enc, self.prev_enc_cycle = self.enc, k
             self.qd_est = self.alpha * self.qd_est + (1.0 - self.alpha) * raw
         # A stale count keeps the last velocity estimate rather than reading as a standstill.
-        self.u = float(commanded_acceleration(self.scheme.i, self.kp, self.kv, q_d, qd_d, qdd_d, q, self.qd_est))
+        kv = self.kv * 2.0 ** (self.kv_rate * k) if self.kv_rate else self.kv
+        self.u = float(commanded_acceleration(self.scheme.i, self.kp, kv, q_d, qd_d, qdd_d, q, self.qd_est))
         self.cycle = k
         if k < self.n_cycles:
             tr = self.tr
