@@ -11,6 +11,7 @@ from types import ModuleType
 
 # name -> module; each experiment adds its line when its module lands.
 EXPERIMENTS: dict[str, str] = {
+    "table2": "hil.experiments.table2",
 }
 
 
