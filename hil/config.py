@@ -53,6 +53,9 @@ class TrajectorySection(_Strict):
     # For the step: lock every other joint in the plant, as the paper did.
     step_lock_others: bool = True
     complex_amplitude_rad: PerJoint | None = None
+    # T1 and the complex path played this many times faster (velocity x s, acceleration x s^2): the
+    # saturation experiment. The step has no time to scale.
+    time_scale: float = Field(1.0, ge=0.1, le=10.0)
 
     @field_validator("complex_amplitude_rad")
     @classmethod
@@ -100,6 +103,9 @@ class PlantSection(_Strict):
     mode_hz: PerJoint = Field(default_factory=lambda: [0.0] * 6)
     mode_damping: PerJoint = Field(default_factory=lambda: [0.05] * 6)
     locked_joints: list[int] = Field(default_factory=list, description="1-based joints held rigidly")
+    # The sampling-to-output delay: the torque computed from cycle k's encoder sample takes effect this long
+    # after it (the previous cycle's is held until then). A whole number of substeps, below the period.
+    dac_delay_s: float = Field(0.0, ge=0.0, le=0.1)
 
     @field_validator("mass_error", "inertia_error")
     @classmethod
@@ -281,6 +287,8 @@ class RunConfig(_Strict):
 
     @model_validator(mode="after")
     def _cross(self) -> RunConfig:
+        if self.run.trajectory == "step" and self.trajectory.time_scale != 1.0:
+            raise ValueError("trajectory.time_scale: applies to T1 and the complex path, not the step")
         if self.sim.wire == "ideal" and (self.plant.encoder_quantization or self.plant.dac_quantization):
             raise ValueError(
                 "sim.wire: 'ideal' carries unquantized values, so set plant.encoder_quantization "
@@ -294,6 +302,11 @@ class RunConfig(_Strict):
                 f"timing.deadline_us: {self.timing.deadline_us:g} us is longer than the period "
                 f"({self.run.period_s * 1e6:g} us)"
             )
+        steps = self.plant.dac_delay_s * self.plant.substeps / self.run.period_s
+        if self.plant.dac_delay_s >= self.run.period_s or abs(steps - round(steps)) > 1e-6:
+            h_ms = 1e3 * self.run.period_s / self.plant.substeps
+            raise ValueError(f"plant.dac_delay_s: {self.plant.dac_delay_s:g} s is not a whole number of substeps "
+                             f"({h_ms:g} ms) below the period")
         # RK4 diverges once h * |lambda| passes about 2.78 (2.785 on the negative real axis,
         # 2.83 on the imaginary one): the amplifier lag (1/tau) and the modes (2 pi f) bound h.
         p = self.plant

@@ -270,7 +270,7 @@ _T1_KNOTS_Q = (0.0, 0.0, 1.5, 1.5, 0.0, 0.0)
 _T1_BLEND_S = 0.5
 
 
-def t1(n_joints: int = 6, dt: float = 0.002, joint: int = 1) -> Trajectory:
+def t1(n_joints: int = 6, dt: float = 0.002, joint: int = 1, time_scale: float = 1.0) -> Trajectory:
     """Trajectory T1 of the paper: only ``joint`` moves, every other joint holds 0.
 
     ``joint`` is a 0-based index; the default 1 is the paper's joint 2. Knots
@@ -278,11 +278,22 @@ def t1(n_joints: int = 6, dt: float = 0.002, joint: int = 1) -> Trajectory:
     peak velocity 2 rad/s, peak acceleration 6 rad/s^2, cruise at +2 rad/s on
     [0.75, 1.0] s and -2 rad/s on [2.25, 2.5] s, plateau 1.5 rad on [1.5, 1.75] s.
     3.5 s long: 1751 samples at dt = 2 ms.
+
+    ``time_scale`` s plays the same path s times faster (knot times and blends divided by s):
+    velocities scale by s, accelerations by s^2 (the saturation experiment).
     """
     joint = _check_joint(joint, n_joints)
+    s = _check_scale(time_scale)
     kq = np.zeros((len(_T1_KNOTS_T), n_joints))
     kq[:, joint] = _T1_KNOTS_Q
-    return via_points(_T1_KNOTS_T, kq, _T1_BLEND_S, dt=dt, name="T1")
+    return via_points([t / s for t in _T1_KNOTS_T], kq, _T1_BLEND_S / s, dt=dt, name="T1")
+
+
+def _check_scale(time_scale: float) -> float:
+    s = float(time_scale)
+    if not (np.isfinite(s) and s > 0.0):
+        raise ValueError(f"time_scale must be positive and finite, got {time_scale!r}")
+    return s
 
 
 # Complex trajectory design. The paper shows one all-joint trajectory (Fig. 21) but gives
@@ -310,7 +321,7 @@ _COMPLEX_SHAPES: tuple[tuple[float, float, float], ...] = (
 
 
 def complex_trajectory(
-    n_joints: int = 6, dt: float = 0.002, amplitude: Sequence[float] | None = None
+    n_joints: int = 6, dt: float = 0.002, amplitude: Sequence[float] | None = None, time_scale: float = 1.0
 ) -> Trajectory:
     """All joints move at once through three via points (our stand-in for the paper's Fig. 21).
 
@@ -327,6 +338,7 @@ def complex_trajectory(
     2 rad/s and 10 rad/s^2). For other joint counts the default amplitudes and shapes
     repeat cyclically. Velocity and acceleration scale linearly with ``amplitude``;
     larger values are accepted but the limits are then the caller's responsibility.
+    ``time_scale`` plays the path that many times faster, as for :func:`t1`.
     """
     if n_joints < 1:
         raise ValueError(f"n_joints must be >= 1, got {n_joints}")
@@ -341,7 +353,8 @@ def complex_trajectory(
     shapes = np.resize(np.asarray(_COMPLEX_SHAPES, dtype=np.float64), (n_joints, 3))
     kq = np.zeros((len(_COMPLEX_KNOTS_T), n_joints))
     kq[2:5, :] = (shapes * amp[:, None]).T
-    return via_points(_COMPLEX_KNOTS_T, kq, _COMPLEX_BLEND_S, dt=dt, name="complex")
+    ts = _check_scale(time_scale)
+    return via_points([t / ts for t in _COMPLEX_KNOTS_T], kq, _COMPLEX_BLEND_S / ts, dt=dt, name="complex")
 
 
 def step(

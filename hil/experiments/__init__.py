@@ -12,6 +12,9 @@ from types import ModuleType
 # name -> module; each experiment adds its line when its module lands.
 EXPERIMENTS: dict[str, str] = {
     "table2": "hil.experiments.table2",
+    "complex": "hil.experiments.complex",
+    "saturation": "hil.experiments.saturation",
+    "claims": "hil.experiments.claims",
 }
 
 

@@ -163,6 +163,7 @@ class Context:
             for name, run in self._with_progress(todo, fn).items():
                 result[name] = run
                 cache[next(k for n, _, k in todo if n == name)] = run
+        result = {n: result[n] for n in names}  # in the order asked for
         self.used.update(result)
         return result
 

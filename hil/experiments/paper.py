@@ -24,3 +24,17 @@ def table2() -> dict[str, dict[str, list[float]]]:
 
 def claims() -> dict[int, str]:
     return {int(k): v for k, v in paper()["claims"].items()}
+
+
+def emulation() -> dict:
+    """The model-error draw of the default plant and the seeds the robustness check redraws it with."""
+    return paper()["emulation"]
+
+
+def draw_model_errors(seed: int, n: int = 6) -> tuple[list[float], list[float]]:
+    """(mass_error, inertia_error) per link, uniform within the bounds (3 decimals, as written in the config)."""
+    import numpy as np
+
+    lo, hi = emulation()["model_error_bounds"]
+    rng = np.random.default_rng(seed)
+    return (rng.uniform(lo, hi, n).round(3).tolist(), rng.uniform(lo, hi, n).round(3).tolist())

@@ -54,6 +54,11 @@ class Plant:
         self.ws = self.arm.workspace()
         self.S = np.zeros((6, 5 * n))
         self.tau_cmd = np.zeros(n)
+        # The codes computed from cycle k's encoder sample reach the amplifiers dac_delay_s after it (the
+        # controllers' compute time, latched at one instant of the cycle whatever the scheme): until then
+        # the amplifiers hold cycle k-1's. Whole substeps (RunConfig checks it).
+        self._delay = round(cfg.dac_delay_s * cfg.substeps / period)
+        self._tau_prev = np.zeros(n)
         self.seed = seed
         # Python numbers: the per-frame conversions must not make numpy scalars.
         self._fs = [float(x) for x in nominal.dac_full_scale]
@@ -87,10 +92,15 @@ class Plant:
         self.tau_cmd[j] = min(max(tau, -lim), lim)
 
     def step(self) -> None:
-        physics.step_k(
-            self.arm.P, self.ws.W, self.ws.D, self.x, self.tau_cmd, self.prm,
-            self.cfg.amp_time_constant_s, self.period, self.cfg.substeps, self.S,
-        )
+        d, n_sub = self._delay, self.cfg.substeps
+        P, W, D, t_amp = self.arm.P, self.ws.W, self.ws.D, self.cfg.amp_time_constant_s
+        if d == 0:
+            physics.step_k(P, W, D, self.x, self.tau_cmd, self.prm, t_amp, self.period, n_sub, self.S)
+            return
+        h = self.period / n_sub
+        physics.step_k(P, W, D, self.x, self._tau_prev, self.prm, t_amp, h * d, d, self.S)
+        physics.step_k(P, W, D, self.x, self.tau_cmd, self.prm, t_amp, h * (n_sub - d), n_sub - d, self.S)
+        self._tau_prev[:] = self.tau_cmd
 
     def encoder(self, j: int, cycle: int = 0) -> float:
         """Joint j's count as published for `cycle`; its noise is a function of (seed, cycle, joint)."""

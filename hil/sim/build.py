@@ -26,8 +26,8 @@ def make_trajectory(cfg: RunConfig, n: int) -> Trajectory:
         return by_name("step", n, dt, joint=tc.step_joint - 1, amplitude=tc.step_amplitude_rad,
                        duration_s=tc.step_duration_s)
     if name == "complex":
-        return by_name("complex", n, dt, amplitude=tc.complex_amplitude_rad)
-    return by_name(name, n, dt)
+        return by_name("complex", n, dt, amplitude=tc.complex_amplitude_rad, time_scale=tc.time_scale)
+    return by_name(name, n, dt, time_scale=tc.time_scale)
 
 
 def effective_config(cfg: RunConfig, n: int) -> RunConfig:
