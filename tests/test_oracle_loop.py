@@ -76,7 +76,7 @@ from hil.sim.reference import simulate
 COUNT = 2 * math.pi / 65536
 Z6 = [0.0] * 6
 RIGID = dict(mass_error=Z6, inertia_error=Z6, viscous_nms=Z6, coulomb_nm=Z6, amp_time_constant_s=0.0, mode_hz=Z6,
-             encoder_noise_counts=0.0)
+             encoder_noise_counts=0.0, dac_delay_s=0.0)
 UNQUANTIZED = dict(encoder_quantization=False, dac_quantization=False)
 # Quantizers off: see the module docstring.
 TOL = {"q_true": 1e-8, "qd_true": 3e-7, "tau_cmd": 1e-5, "qd_est": 2e-7, "u": 2e-5,
@@ -160,6 +160,8 @@ def _options(base: RunConfig) -> dict[str, tuple[RunConfig, int | None, bool]]:
         "coulomb": (ideal(base, {"coulomb_nm": p.coulomb_nm}), None, False),
         "structural_modes": (ideal(base, {"mode_hz": p.mode_hz, "mode_damping": p.mode_damping}), None, False),
         "amplifier_lag": (ideal(base, {"amp_time_constant_s": p.amp_time_constant_s}), None, False),
+        "dac_delay": (ideal(base, {"dac_delay_s": p.dac_delay_s}), None, False),
+        "dac_delay_short": (ideal(base, {"dac_delay_s": 0.00025}), None, False),
         "velocity_filter": (ideal(base, controller={"velocity_filter_hz": 40.0}), None, False),
         "gain_override": (ideal(base, controller={"kp": kp, "kv": [2 * math.sqrt(x) for x in kp]}), None, False),
         "locked_joints": (ideal(base, {"locked_joints": [1, 4, 6]}), 800, False),

@@ -119,7 +119,8 @@ def test_encoder_counts_are_16_bit_integers(noise: float, arm: hil.ArmModel, def
 
 def test_amplifier_lag_is_first_order(arm: hil.ArmModel, default_plant: PlantSection) -> None:
     tau_amp = default_plant.amp_time_constant_s
-    cfg = default_plant.model_copy(update={"locked_joints": [1, 2, 3, 4, 5, 6]})
+    # The DAC delay off: the torque then acts from the start of the period (the delay: test_plant_closed_form).
+    cfg = default_plant.model_copy(update={"locked_joints": [1, 2, 3, 4, 5, 6], "dac_delay_s": 0.0})
     plant = Plant(arm, cfg, T)
     plant.set_dac(2, 10000.0)
     plant.step()

@@ -119,6 +119,41 @@ def test_coulomb_friction_decelerates_at_c_over_j(arm: hil.ArmModel, pin_model, 
     assert v.min() > -1e-9
 
 
+# -- the DAC delay -----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize(("free", "delay"), [(1, 0.001), (2, 0.00025), (2, 0.0)])
+def test_dac_delay_holds_the_previous_torque(arm: hil.ArmModel, pin_model, free: int, delay: float) -> None:
+    """A torque step written in cycle 0 acts only after dac_delay_s d: at t_1 the free joint (at rest, rigid,
+    no friction) has qd = tau (T - d) / J_eff and q = tau (T - d)^2 / (2 J_eff); in cycle 1 the torque acts
+    all period long, and a torque removed in cycle 2 still acts for d. All within 1 %."""
+    j, T, tau = free - 1, 0.002, 5.0
+    J_eff = pin_mass_matrix(pin_model, Q_LOCKED)[j, j]
+    plant = plant_with(arm, T, 8, locked_joints=free_one(free), dac_delay_s=delay)
+    plant.x[:N] = Q_LOCKED
+    plant.tau_cmd[j] = tau
+    plant.step()
+    a = tau / J_eff
+    assert plant.qd[j] == pytest.approx(a * (T - delay), rel=REL)
+    assert plant.q[j] - Q_LOCKED[j] == pytest.approx(0.5 * a * (T - delay) ** 2, rel=REL)
+    plant.step()
+    assert plant.qd[j] == pytest.approx(a * (2 * T - delay), rel=REL)
+    plant.tau_cmd[j] = 0.0
+    plant.step()
+    assert plant.qd[j] == pytest.approx(a * 2 * T, rel=REL)  # the removed torque acted for d more
+
+
+def test_dac_delay_must_be_whole_substeps() -> None:
+    from hil.config import load_config
+    from hil.errors import ConfigError
+
+    cfg = load_config()
+    with pytest.raises(ConfigError, match=r"plant\.dac_delay_s"):
+        cfg.with_overrides(plant={"dac_delay_s": 0.0003})  # 8 substeps of 0.25 ms
+    with pytest.raises(ConfigError, match=r"plant\.dac_delay_s"):
+        cfg.with_overrides(plant={"dac_delay_s": 0.002})  # a whole period
+    assert cfg.with_overrides(plant={"dac_delay_s": 0.00075}).plant.dac_delay_s == 0.00075
+
+
 # -- the amplifier and the structural mode ---------------------------------------------------------------------
 
 @pytest.mark.parametrize("t_amp", [3e-4, 1e-3])

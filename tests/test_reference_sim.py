@@ -17,9 +17,9 @@ from hil.trajectory import t1
 
 COUNT = 2 * math.pi / 65536  # one encoder count, rad
 ZERO6 = [0.0] * 6
-# No model error, no friction, no amplifier lag, no structural modes.
+# No model error, no friction, no amplifier lag, no structural modes, no DAC delay.
 RIGID = dict(mass_error=ZERO6, inertia_error=ZERO6, viscous_nms=ZERO6, coulomb_nm=ZERO6,
-             amp_time_constant_s=0.0, mode_hz=ZERO6, encoder_noise_counts=0.0)
+             amp_time_constant_s=0.0, mode_hz=ZERO6, encoder_noise_counts=0.0, dac_delay_s=0.0)
 IDEAL = dict(plant=dict(RIGID, encoder_quantization=False, dac_quantization=False), sim=dict(wire="ideal"))
 
 
@@ -221,7 +221,8 @@ def test_slow_dynamics_misses_counted(base: RunConfig, schemes: dict[str, Trace]
     # Nothing ever got through: hold keeps the initial code 0, like zero; the arm stays home.
     for policy in ("hold", "zero"):
         assert np.all(out[policy]["code"] == 0.0)
-        assert np.all(out[policy]["q_true"] == 0.0)
+        # Home to rounding: the true arm's gravity at home is 1e-30 N m (not exactly 0) on joints 1-2.
+        assert np.abs(out[policy]["q_true"]).max() < 1e-20
     # ijc applies J u3 itself on every cycle: exactly the IJC3 run.
     for k in ("code", "q_true", "qd_true", "tau_cmd"):
         assert np.array_equal(out["ijc"][k], schemes["IJC3"][k], equal_nan=True), k

@@ -14,7 +14,7 @@ import numpy as np
 
 from hil.experiments.common import Context, Outcome, Run, md_table, overrides
 from hil.experiments.paper import claims as claim_text
-from hil.experiments.paper import draw_model_errors, emulation
+from hil.experiments.paper import draw_model_errors, emulation, table2
 from hil.experiments.table2 import JOINTS_1_3
 
 THREE = ("CT3", "RCT3", "IJC3")
@@ -36,12 +36,19 @@ def claim1(res: dict) -> dict:
     ct_small = {k: [all(f(res, "CT3")[j] < f(res, s)[j] for s in THREE if s != "CT3") for j in JOINTS_1_3]
                 for k, f in (("pos", _pos), ("vel", _vel))}
     largest = [max(THREE, key=lambda s, j=j: _pos(res, s)[j]) for j in JOINTS_1_3]
-    return {"holds": all(ct_small["pos"]) and all(ct_small["vel"]), "ct3_smallest": ct_small,
-            "largest_position_error": largest,
+    # The wording's second half is stronger than the paper's own Table 2, where RCT3 is above IJC3 on
+    # joint 2: what is checked is that the largest error sits where the paper's table has it.
+    ref = table2()
+    paper_largest = [max(THREE, key=lambda s, j=j: ref[s]["max_pos_error_rad"][j]) for j in JOINTS_1_3]
+    as_paper = largest == paper_largest
+    return {"holds": all(ct_small["pos"]) and all(ct_small["vel"]) and as_paper, "ct3_smallest": ct_small,
+            "largest_position_error": largest, "paper_largest_position_error": paper_largest,
             "ijc3_largest_literal": [x == "IJC3" for x in largest],
             "figure": "Table 2; Figs. 9-14",
             "evidence": f"CT3 smallest pos {ct_small['pos']}, vel {ct_small['vel']}; largest pos error per joint "
-                        f"{largest} (the paper's own Table 2: IJC3, RCT3, IJC3)"}
+                        f"{', '.join(largest)}, as in the paper's Table 2 ({', '.join(paper_largest)}): {as_paper}; "
+                        f"so IJC3 is the largest on joints {[j + 1 for j in JOINTS_1_3 if largest[j] == 'IJC3']} "
+                        "only, here as in the paper"}
 
 
 def claim2(res: dict) -> dict:

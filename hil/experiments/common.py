@@ -71,13 +71,21 @@ class Run:
 
     @property
     def faults(self) -> list[dict]:
-        """The supervisor's fault events (an e-stop says why)."""
-        return [e for e in self.summary.get("events") or [] if e.get("kind") == "fault"]
+        """The supervisor's events that stop a run (an e-stop says why): faults (following error, a safe
+        state, a lost peer) and, where the safety layer has it, the joint-limit stop."""
+        return stop_events(self.summary)
 
     @property
     def rrd(self) -> Path | None:
         p = self.dir / "run.rrd"
         return p if p.exists() else None
+
+
+STOP_KINDS = ("fault", "limit")
+
+
+def stop_events(summary: dict) -> list[dict]:
+    return [e for e in summary.get("events") or [] if e.get("kind") in STOP_KINDS]
 
 
 def overrides(cfg: RunConfig, changes: dict[str, Any]) -> RunConfig:
@@ -233,7 +241,7 @@ class Context:
         d = self._run_dir(name)
         tr = simulate(cfg)
         summary = tr.summary()
-        stopped = any(e.get("kind") == "fault" for e in summary.get("events") or [])
+        stopped = bool(stop_events(summary))
         summary["exit"] = {"status": 1 if stopped else 0}
         trace.save(tr.arrays, d / trace.TRACES_FILE)
         dump_config(cfg, d / "config.json")

@@ -21,7 +21,8 @@ What one cycle k does (period T):
 5. the DAC code ``round(tau / full_scale * 32767)`` clipped to [-32768, 32767]; a torque that
    missed its deadline is replaced by the miss policy (hold the last code, the IJC code, or 0);
 6. the amplifier turns the code back into ``code / 32767 * full_scale``, clipped at the torque
-   limit, and holds it over [t_k, t_k+1] (zero-order hold);
+   limit, and holds it from t_k + dac_delay_s to t_k+1 + dac_delay_s (zero-order hold; the previous
+   cycle's torque until then);
 7. the true plant is integrated over the period: amplifier lag, structural mode, viscous and
    tanh-smoothed Coulomb friction, and the true rigid body (mass and inertia errors, payload)
    with locked joints removed from the equations.
@@ -190,6 +191,7 @@ class Loop:
     zeta: np.ndarray
     locked: np.ndarray  # bool per joint
     substeps: int
+    delay: int = 0  # the DAC delay, in this oracle's substeps
 
 
 def arm_models(urdf: Path, gravity: tuple[float, float, float], mass_error: Any, inertia_error: Any,
@@ -239,6 +241,9 @@ def from_config(cfg: Any, substeps: int = 16) -> Loop:
         raise ValueError(f"the oracle has no trajectory {r.trajectory!r}")
     if p.encoder_noise_counts:
         raise ValueError("the oracle has no encoder noise")
+    delay = p.dac_delay_s * substeps / T
+    if abs(delay - round(delay)) > 1e-9:
+        raise ValueError(f"the oracle's {substeps} substeps do not divide the DAC delay {p.dac_delay_s} s")
     fc = c.velocity_filter_hz
     arr = lambda key: np.asarray(drive[key], dtype=float)  # noqa: E731
     return Loop(
@@ -252,7 +257,7 @@ def from_config(cfg: Any, substeps: int = 16) -> Loop:
         q_d=q_d, qd_d=qd_d, qdd_d=qdd_d, nominal=nominal, true=true,
         b=np.asarray(p.viscous_nms, float), C=np.asarray(p.coulomb_nm, float), eps=p.coulomb_smoothing_rad_s,
         t_amp=p.amp_time_constant_s, w=TWO_PI * np.asarray(p.mode_hz, float), zeta=np.asarray(p.mode_damping, float),
-        locked=locked, substeps=substeps,
+        locked=locked, substeps=substeps, delay=round(delay),
     )
 
 
@@ -274,14 +279,17 @@ class TruePlant:
         out = np.zeros((n, 4))
         for j in range(n):
             out[j, 1 if lp.w[j] > 0 else 0 if lp.t_amp > 0 else 3] = 1.0
-        # G[m, j] = out_j . Phi_j(m h / 2): the applied torque at the m-th half substep
+        # G[m, j] = out_j . Phi_j(m h / 2): the applied torque at the m-th half substep; Ps[m] = Phi(m h / 2)
         G = np.zeros((2 * N + 1, n, 4))
+        Ps = np.zeros((2 * N + 1, n, 4, 4))
         P = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
         for m in range(2 * N + 1):
             G[m] = np.einsum("ja,jab->jb", out, P)
+            Ps[m] = P
             if m < 2 * N:
                 P = np.einsum("jab,jbc->jac", half, P)
-        self.G, self.Phi = G, P
+        self.G, self.Ps = G, Ps
+        self.c_prev = np.zeros(n)  # the torque held until the DAC delay has passed
         self.free = np.flatnonzero(~lp.locked)
         self.ff = np.ix_(self.free, self.free)
         self.any_locked = bool(lp.locked.any())
@@ -300,16 +308,23 @@ class TruePlant:
         return a
 
     def period(self, c: np.ndarray) -> None:
+        """One period under torque c, the previous one's held for the DAC delay first."""
+        lp = self.lp
+        for cmd, steps in ([(self.c_prev, lp.delay), (c, lp.substeps - lp.delay)] if lp.delay else [(c, lp.substeps)]):
+            self._hold(cmd, steps)
+        self.c_prev = np.array(c, dtype=float)
+
+    def _hold(self, c: np.ndarray, steps: int) -> None:
         lp = self.lp
         Z = self.Z
         Z[:, 3] = c
         if lp.t_amp == 0:
             Z[:, 0] = c
-        A = np.einsum("mjb,jb->mj", self.G, Z)
-        self.Z = np.einsum("jab,jb->ja", self.Phi, Z)
+        A = np.einsum("mjb,jb->mj", self.G[: 2 * steps + 1], Z)
+        self.Z = np.einsum("jab,jb->ja", self.Ps[2 * steps], Z)
         q, v, h = self.q, self.qd, self.h
         f = self.qdd
-        for s in range(lp.substeps):
+        for s in range(steps):
             a0, a1, a2 = A[2 * s], A[2 * s + 1], A[2 * s + 2]
             k1v = f(q, v, a0)
             q2, v2 = q + 0.5 * h * v, v + 0.5 * h * k1v

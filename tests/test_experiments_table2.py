@@ -1,0 +1,159 @@
+"""The experiments' framework, table2 and claims (hil.experiments; docs/paper.md).
+
+One test goes through the full stack (CT3, RCT3 and IJC3 on T1, lockstep, two at once on their own
+ports): the paper's Table 2 ordering on joints 1-3, and results.json against report.md. The others
+use the one-process reference, which the stack equals bit for bit in lockstep (tests/test_stack.py),
+where the test is about the analysis.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hil.config import SCHEMES, load_config
+from hil.experiments import table2
+from hil.experiments.common import Context, overrides, write_outcome
+from hil.experiments.paper import TABLE2_SCHEMES, draw_model_errors, emulation
+from hil.trajectory import t1
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _ports(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Bus ports of this xdist worker's own, apart from the StackRunner's (tests/conftest.py)."""
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    index = int(worker[2:]) if worker[2:].isdigit() else 0
+    monkeypatch.setenv("HIL_EXPERIMENT_PORT", str(46000 + 500 * (index % 30) + 450))
+
+
+def table2_rows(report: str) -> dict[int, list[float]]:
+    """Joint -> the six emulated numbers of the Table 2 layout (the paper's in brackets dropped)."""
+    rows = {}
+    for line in report.splitlines():
+        m = re.match(r"\| (\d) \| (.*) \|$", line)
+        if m and "(" in m.group(2):
+            rows[int(m.group(1))] = [float(c.split(" (")[0]) for c in m.group(2).split(" | ")]
+    return rows
+
+
+def _cells(line: str) -> list[str]:
+    return [c.strip() for c in line.strip().strip("|").split("|")]
+
+
+def check_report_matches(out: Path, schemes: tuple[str, ...]) -> dict:
+    """results.json and report.md say the same: every number of the Table 2 layout (ours and the paper's)
+    and of the full nine-scheme tables, and every figure is embedded."""
+    res = json.loads((out / "results.json").read_text())
+    report = (out / "report.md").read_text()
+    lines = report.splitlines()
+    rows = table2_rows(report)
+    assert sorted(rows) == [1, 2, 3]
+    keys = ("max_pos_error_rad", "max_vel_error_rad_s")
+    for j, cells in rows.items():
+        assert cells == [float(table2.fmt(res["schemes"][s][k][j - 1])) for s in TABLE2_SCHEMES for k in keys]
+        line = next(x for x in lines if x.startswith(f"| {j} |"))
+        assert re.findall(r"\(([\d.]+)\)", line) == [f"{res['paper'][s][k][j - 1]:g}" for s in TABLE2_SCHEMES
+                                                       for k in keys]
+    for s in schemes:  # the full tables: one row per scheme, position then velocity
+        found = [x for x in lines if x.startswith(f"| {s} |")]
+        assert [_cells(x)[1:] for x in found] == [[table2.fmt(v) for v in res["schemes"][s][k]] for k in keys]
+    for f in res["figures"]:
+        assert (out / f).stat().st_size > 0 and f"]({f})" in report
+    return res
+
+
+def test_table2_through_the_stack(tmp_path: Path, stack_runner: object, monkeypatch: pytest.MonkeyPatch) -> None:
+    """CT3, RCT3, IJC3 on T1 through the nine-process stack: the paper's ordering on joints 1-3 (CT3 below
+    RCT3 and below IJC3 in position error, and CT3 the smallest velocity error), each run recorded, and
+    results.json matching report.md."""
+    _ports(monkeypatch)
+    ctx = Context(tmp_path / "t2", load_config(), "stack", jobs=2, rerun="save")
+    outcome = table2.run(ctx, schemes=TABLE2_SCHEMES)
+    write_outcome(ctx, "table2", outcome, 0.0)
+    assert outcome.ok, outcome.report
+    res = check_report_matches(ctx.out, TABLE2_SCHEMES)
+    pos = {s: res["schemes"][s]["max_pos_error_rad"] for s in TABLE2_SCHEMES}
+    vel = {s: res["schemes"][s]["max_vel_error_rad_s"] for s in TABLE2_SCHEMES}
+    for j in range(3):
+        assert pos["CT3"][j] < pos["RCT3"][j] and pos["CT3"][j] < pos["IJC3"][j], (j, pos)
+        assert vel["CT3"][j] < vel["RCT3"][j] and vel["CT3"][j] < vel["IJC3"][j], (j, vel)
+    assert res["ordering"] == {"CT3<RCT3": [True] * 3, "CT3<IJC3": [True] * 3}
+    for s in TABLE2_SCHEMES:
+        run = ctx.used[s]
+        assert run.status == 0 and run.summary["complete"] and run.summary["mode"] == "lockstep"
+        assert run.rrd is not None and run.rrd.stat().st_size > 0
+        assert len(run.summary["nodes"]) == 9  # the stack's processes, not the reference
+    # Distinct port pairs for the two concurrent runs.
+    ports = {json.loads((ctx.out / "runs" / f"{s}.config.json").read_text())["bus"]["ctrl"]["port"]
+             for s in TABLE2_SCHEMES}
+    assert len(ports) == 2
+
+
+def test_table2_nine_schemes_report(tmp_path: Path) -> None:
+    """All nine schemes (the reference): results.json holds every scheme's per-joint errors, equal to each
+    run's summary, and the report says the same numbers; the figures Figs. 2-20 are written."""
+    ctx = Context(tmp_path / "t2", load_config(), "simulate")
+    outcome = table2.run(ctx)
+    write_outcome(ctx, "table2", outcome, 0.0)
+    res = check_report_matches(ctx.out, SCHEMES)
+    assert sorted(res["schemes"]) == sorted(SCHEMES)
+    for s in SCHEMES:
+        summ = json.loads((ctx.out / "runs" / s / "summary.json").read_text())
+        assert res["schemes"][s]["max_pos_error_rad"] == summ["max_pos_error_rad"]
+        assert len(res["schemes"][s]["max_vel_error_rad_s"]) == 6
+    names = [Path(f).stem for f in res["figures"]]
+    assert [int(n[3:5]) for n in names] == list(range(2, 21))
+
+
+def test_claims_cli_exits_0_with_every_claim(tmp_path: Path) -> None:
+    """`hil experiment claims --engine simulate`: exit 0, one entry per claim with holds and its figure, and
+    the sub-experiments' folders."""
+    out = tmp_path / "claims"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "experiment", "claims", "--engine", "simulate",
+                           "--out", str(out)], capture_output=True, text=True, env=env, cwd=ROOT, timeout=900)
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())
+    assert sorted(res["claims"], key=int) == [str(k) for k in range(1, 8)]
+    for c in res["claims"].values():
+        assert c["holds"] is True and c["figure"] and c["claim"]
+    assert set(res["robustness"]) == {str(s) for s in emulation()["redraw_seeds"]}
+    for sub in ("table2", "complex", "saturation"):
+        assert (out / sub / "results.json").exists() and (out / sub / "report.md").exists()
+    assert "all claims hold" in done.stdout
+
+
+def test_experiment_cli_rejects_unknown_names() -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "experiment", "nope"], capture_output=True, text=True,
+                          env=env, cwd=ROOT)
+    assert done.returncode == 2 and "experiment" in done.stderr and done.stderr.count("\n") == 1
+
+
+def test_default_model_errors_are_the_documented_draw() -> None:
+    """configs/default.toml's mass and inertia errors are the seeded draw docs/paper.md describes."""
+    cfg = load_config()
+    me, ie = draw_model_errors(emulation()["default_seed"])
+    assert (cfg.plant.mass_error, cfg.plant.inertia_error) == (me, ie)
+    lo, hi = emulation()["model_error_bounds"]
+    assert all(lo <= x <= hi for x in me + ie)
+
+
+@pytest.mark.parametrize("scale", [0.5, 1.0, 2.5])
+def test_time_scale_plays_t1_faster(scale: float) -> None:
+    """trajectory.time_scale s: the same path in 1/s of the time, velocity x s, acceleration x s^2."""
+    base, fast = t1(), t1(time_scale=scale)
+    assert fast.n_steps == round((base.n_steps - 1) / scale) + 1
+    assert np.abs(fast.qd).max() == pytest.approx(2.0 * scale, rel=1e-3)
+    assert np.abs(fast.qdd).max() == pytest.approx(6.0 * scale**2, rel=2e-3)
+    assert np.abs(fast.q).max() == pytest.approx(1.5, abs=1e-12)
+    cfg = overrides(load_config(), {"trajectory.time_scale": scale})
+    assert cfg.trajectory.time_scale == scale
