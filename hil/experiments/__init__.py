@@ -14,6 +14,10 @@ EXPERIMENTS: dict[str, str] = {
     "identify": "hil.experiments.identify",
     "step": "hil.experiments.step",
     "gains": "hil.experiments.gains",
+    "table2": "hil.experiments.table2",
+    "complex": "hil.experiments.complex",
+    "saturation": "hil.experiments.saturation",
+    "claims": "hil.experiments.claims",
 }
 
 

@@ -29,8 +29,8 @@ def make_trajectory(cfg: RunConfig, n: int) -> Trajectory:
         return by_name("sines", n, dt, joint=tc.excite_joint - 1, hz=tc.excite_hz, periods=tc.excite_periods,
                        velocity=tc.excite_velocity_rad_s, lead_periods=tc.excite_lead_periods)
     if name == "complex":
-        return by_name("complex", n, dt, amplitude=tc.complex_amplitude_rad)
-    return by_name(name, n, dt)
+        return by_name("complex", n, dt, amplitude=tc.complex_amplitude_rad, time_scale=tc.time_scale)
+    return by_name(name, n, dt, time_scale=tc.time_scale)
 
 
 def effective_config(cfg: RunConfig, n: int) -> RunConfig:
