@@ -103,14 +103,16 @@ def test_the_rigid_sampled_loop_is_limited_at_two_over_the_period_and_a_mode_low
 # -- through the stack (short runs) ----------------------------------------------------------------------
 
 def test_identification_of_one_joint_through_the_stack(ctx: common.Context) -> None:
-    """Joint 2 from 10 to 2.5 Hz: J within 5 % of the model's D(0)_22; results.json says it."""
+    """Joint 2 from 10 to 2.5 Hz on the default plant without its model error (so that the model's
+    D(0) is the plant's): J within 5 % of D(0)_22, and within 2 % of it in fact; results.json says it."""
+    ctx.base = ctx.base.with_overrides(plant={"mass_error": [0.0] * 6, "inertia_error": [0.0] * 6})
     out = identify.identify(ctx, joints=[2], hz=(10.0, 6.25, 4.0, 2.5), periods=(3, 3, 2, 2))
     common.write_outcome(ctx, "identify", out, 0.0)
     arm = load_arm(ctx.base.drive_path)
     d22 = mass_matrix(arm, np.zeros(arm.n))[1, 1]
     res = json.loads((ctx.out / "results.json").read_text())
     J = res["J_identified"]["2"]
-    assert abs(J / d22 - 1) < 0.05, (J, d22)
+    assert abs(J / d22 - 1) < 0.02, (J, d22)
     assert res["within_10pct"] and res["joints"]["2"]["slope_db_per_decade"] == pytest.approx(-40, abs=2)
     assert (ctx.out / "identify_bode_j2.png").exists()
     # The stack's run is the reference simulation's, bit for bit.
@@ -128,13 +130,13 @@ def test_step_check_through_the_stack(ctx: common.Context) -> None:
 
 
 def test_gains_detection_on_a_short_sweep_through_the_stack(ctx: common.Context) -> None:
-    """Joint 6, kv turned up from 80 to 1280 in one run: quiet at first, it trips below its loop's
-    stability limit on the 220 Hz mode (about 610) and well below where the rigid plant trips."""
-    out = gains.gains(ctx, joints=[6], kv_start=80.0, kv_top=1280.0)
-    j6 = out.results["joints"]["6"]
-    ratio, kv = np.asarray(j6["ramp"]["ratio"]), np.asarray(j6["ramp"]["kv"])
-    assert kv[0] == pytest.approx(80.0, rel=0.1) and np.all(ratio[kv < 150] < gains.THRESHOLD)
-    assert 0.5 * j6["kv_limit_linear"] < j6["kv_max"] < 1.1 * j6["kv_limit_linear"]
-    assert j6["kv_max_rigid"] > 1.5 * j6["kv_max"]
-    assert j6["kv"] == pytest.approx(0.8 * j6["kv_max"]) and j6["kp"] == pytest.approx(j6["kv"] ** 2 / 4)
+    """Joint 2, kv turned up from 40 to 640 in one run: quiet at first, it trips near its loop's
+    stability limit on the 80 Hz mode (about 195), well below where the rigid plant trips."""
+    out = gains.gains(ctx, joints=[2], kv_start=40.0, kv_top=640.0)
+    j2 = out.results["joints"]["2"]
+    ratio, kv = np.asarray(j2["ramp"]["ratio"]), np.asarray(j2["ramp"]["kv"])
+    assert kv[0] == pytest.approx(40.0, rel=0.1) and np.all(ratio[kv < 80] < gains.THRESHOLD)
+    assert 0.7 * j2["kv_limit_linear"] < j2["kv_max"] < 1.3 * j2["kv_limit_linear"]
+    assert j2["kv_max_rigid"] > 1.5 * j2["kv_max"]
+    assert j2["kv"] == pytest.approx(0.8 * j2["kv_max"]) and j2["kp"] == pytest.approx(j2["kv"] ** 2 / 4)
     assert (ctx.out / "gains_sweep.png").exists()

@@ -22,11 +22,11 @@ centre of that window. Below it the ratio grows about in proportion to kv; at it
 through the amplifier lag, the structural mode and the sampling delay has no gain margin left,
 and the ratio jumps by an order of magnitude.
 
-The same ramp on the rigid plant (no lag, no mode) trips only near the sampling limit (about
-2 / T = 1000 1/s), so what the procedure finds with the modes is the modes. The linearized loop's
-stability limit is computed beside it (`kv_limit`) from the plant's mode, lag, inertia and viscous
-friction, which explains the number; and the mode frequency that would put 0.8 kv_max on Table
-1's kv is given (`mode_for_kv`).
+The same ramp on the rigid plant (no lag, no mode) shows what the sampling and the controller's
+sample-to-output delay alone allow (linearized, about 600 1/s with the default 1 ms delay; 2 / T =
+1000 1/s without it). The linearized loop's stability limit is computed beside it (`kv_limit`) from
+the plant's mode, lag, delay, inertia and viscous friction, which explains the number; and the
+mode frequency that would put 0.8 kv_max on Table 1's kv is given (`mode_for_kv`).
 """
 
 from __future__ import annotations
@@ -141,13 +141,13 @@ def _expm(M: np.ndarray) -> np.ndarray:
 
 
 def kv_limit(Jp: float, Jc: float, b: float, k: float, f_mode: float, zeta: float, t_amp: float,
-             T: float = 0.002) -> float:
+             T: float = 0.002, delay: float = 0.0) -> float:
     """The largest stable kv of tau = -Jc kv (q_k - q_k-1)/T on one joint: inertia Jp, viscous b,
-    gravity stiffness k, amplifier lag t_amp, one mode (f_mode, zeta), zero-order hold over T."""
+    gravity stiffness k, amplifier lag t_amp, one mode (f_mode, zeta), the torque held over T and
+    applied `delay` s after the sample (the previous one held until then)."""
     # x = [q, qd, ta, y, yd]; the input is the held torque command.
     A, B = np.zeros((5, 5)), np.zeros(5)
     A[0, 1], A[1, 0], A[1, 1] = 1.0, -k / Jp, -b / Jp
-    src = 2  # where the torque reaching the link comes from
     if t_amp > 0:
         A[2, 2], B[2] = -1 / t_amp, 1 / t_amp
     if f_mode > 0:
@@ -159,21 +159,30 @@ def kv_limit(Jp: float, Jc: float, b: float, k: float, f_mode: float, zeta: floa
             B[4] = w * w
         A[1, 3] = 1 / Jp
     elif t_amp > 0:
-        A[1, src] = 1 / Jp
+        A[1, 2] = 1 / Jp
     else:
         B[1] = 1 / Jp
-    M = np.zeros((6, 6))
-    M[:5, :5], M[:5, 5] = A * T, B * T
-    E = _expm(M)
-    Ad, Bd = E[:5, :5], E[:5, 5]
+
+    def hold(t: float) -> tuple[np.ndarray, np.ndarray]:
+        M = np.zeros((6, 6))
+        M[:5, :5], M[:5, 5] = A * t, B * t
+        E = _expm(M)
+        return E[:5, :5], E[:5, 5]
+
+    E1, G1 = hold(delay)  # the previous command, until the delay has passed
+    E2, G2 = hold(T - delay)
+    Ad, B_prev, B_now = E2 @ E1, E2 @ G1, G2
 
     def radius(kv: float) -> float:
-        K = np.zeros(6)
+        # z = [x (5), q_k-1, u_k-1]; u_k = -Jc kv (q_k - q_k-1) / T.
+        K = np.zeros(7)
         K[0], K[5] = -Jc * kv / T, Jc * kv / T
-        Acl = np.zeros((6, 6))
+        Acl = np.zeros((7, 7))
         Acl[:5, :5] = Ad
-        Acl[:5, :] += np.outer(Bd, K)
+        Acl[:5, :] += np.outer(B_now, K)
+        Acl[:5, 6] += B_prev
         Acl[5, 0] = 1.0
+        Acl[6, :] = K
         ev = np.linalg.eigvals(Acl)
         ev = ev[np.abs(ev - 1) > 1e-6]  # kp = 0: the position itself is not held
         return float(np.max(np.abs(ev)))
@@ -188,12 +197,12 @@ def kv_limit(Jp: float, Jc: float, b: float, k: float, f_mode: float, zeta: floa
 
 
 def mode_for_kv(target: float, Jp: float, Jc: float, b: float, k: float, zeta: float, t_amp: float,
-                f_now: float, T: float = 0.002) -> float:
+                f_now: float, T: float = 0.002, delay: float = 0.0) -> float:
     """The mode frequency (damping fixed) whose stability limit is `target`."""
     lo, hi = 1.0, max(f_now, 1.0) * 4
     for _ in range(40):
         mid = math.sqrt(lo * hi)
-        lo, hi = (mid, hi) if kv_limit(Jp, Jc, b, k, mid, zeta, t_amp, T) < target else (lo, mid)
+        lo, hi = (mid, hi) if kv_limit(Jp, Jc, b, k, mid, zeta, t_amp, T, delay) < target else (lo, mid)
     return lo
 
 
@@ -207,10 +216,11 @@ def linear_analysis(base: RunConfig, arm: ArmModel, kv_table: list[float]) -> di
         dq[j] = 1e-6
         kg = float((gravity(plant, dq)[j] - gravity(plant, -dq)[j]) / 2e-6)
         args = (float(Jp[j]), float(arm.J[j]), float(p.viscous_nms[j]), kg)
-        out["kv_limit"].append(kv_limit(*args, p.mode_hz[j], p.mode_damping[j], p.amp_time_constant_s, T))
-        out["kv_limit_rigid"].append(kv_limit(*args, 0.0, 0.1, 0.0, T))
+        d = p.dac_delay_s
+        out["kv_limit"].append(kv_limit(*args, p.mode_hz[j], p.mode_damping[j], p.amp_time_constant_s, T, d))
+        out["kv_limit_rigid"].append(kv_limit(*args, 0.0, 0.1, 0.0, T, d))
         out["mode_hz_for_table1"].append(mode_for_kv(kv_table[j] / FRACTION, *args, p.mode_damping[j],
-                                                     p.amp_time_constant_s, p.mode_hz[j] or 100.0, T))
+                                                     p.amp_time_constant_s, p.mode_hz[j] or 100.0, T, d))
     return out
 
 
@@ -304,6 +314,9 @@ def _report(table: str, fig: Any, per_joint: dict[str, Any], near: bool) -> str:
     over = [x["kv_limit_linear"] / (x["kv_table1"] / FRACTION) for x in p]
     rig = [x["kv_max_rigid"] / x["kv_max"] for x in p if math.isfinite(x["kv_max"])]
     span = f"{100 * min(trip):.0f}-{100 * max(trip):.0f} %" if trip else "-"
+    rise = 100 * (2 ** (WINDOW * 0.002 / KV_DOUBLING_S) - 1)
+    lo_r = min(x["kv_limit_rigid_linear"] for x in p)
+    hi_r = max(x["kv_limit_rigid_linear"] for x in p)
     rig_span = (f"{min(rig):.1f}-{max(rig):.1f} times higher" if rig and all(math.isfinite(r) for r in rig)
                 else "higher, or not at all below the top of the ramp,")
     return f"""## Gain design (the paper's section 4) on the emulated arm
@@ -324,10 +337,11 @@ broadband up to 250 Hz; kv turns it into a torque J kv n. Below kv_max the link'
 about in proportion to kv (the figure's straight lines). Near the loop's stability limit, closed
 through the amplifier lag, the structural mode and the sampling delay, the ratio jumps by an order
 of magnitude and the torque saturates. The sweep trips at {span} of the linearized loop's limit
-(column "linear stability limit": the plant's mode, lag, inertia and viscous friction, without
-quantization; kv rises {100 * (2 ** (WINDOW * 0.002 / KV_DOUBLING_S) - 1):.0f} % over one window). The same ramp on the
-rigid plant (no lag, no mode) trips {rig_span}: its only limit is the sampling, near
-2/T = 1000 1/s. So the unmodeled dynamics set kv_max.
+(column "linear stability limit": the plant's mode, lag, delay, inertia and viscous friction,
+without quantization; kv rises {rise:.0f} % over one window). The same ramp on the rigid plant
+(no lag, no mode) trips {rig_span}: its limits are the sampling and the controller's
+sample-to-output delay (linearized: {lo_r:.0f}-{hi_r:.0f} 1/s; 2/T = 1000 1/s without the delay).
+Where the two are far apart the structural mode sets kv_max; where they are close, the delay does.
 
 **Against Table 1.** A mode at f with damping zeta limits kv to roughly 2 zeta (2 pi f) times a
 phase factor (the loop's phase crossover lies below the mode, where the half-sample delays of the

@@ -8,19 +8,21 @@ acceleration (SETPOINT -> JOINT_STATE -> DAC), and `hil simulate` runs the same 
 Design choices, and why:
 - **One velocity amplitude V per joint for every frequency** (position V/w). The segments then
   join smoothly (q = 0, qd = V, qdd = 0 at every seam), so an open-loop double integrator does not
-  drift at the seams; V is set from the joint's torque limit at 10 Hz (so the high lines stay
-  well inside it) and capped so that 0.1 Hz swings at most 0.5 rad.
+  drift at the seams. V is as large as the joint's torque limit at 10 Hz allows (friction is a
+  torque of fixed size: the larger the motion, the smaller its share), capped so that the path
+  swings at most 0.5 rad at 0.1 Hz (V = 0.31 rad/s).
 - **No gravity compensation, no position loop.** At home the forearm and the wrist hang straight
   down (g(0) = 0): joints 3 and 5 are stable pendulums (about 1 and 1.8 Hz), the others feel no
   gravity, so nothing falls. Their gravity stiffness k is part of the torque-to-angle response
   the fit identifies (and is checked against the model's dg/dq).
 - **The response is read at each segment's frequency** (one-bin DFT over whole periods, the
   first period of each segment dropped as the seam's transient), from the torque the amplifier
-  was commanded (the DAC code) to the encoder angle. The half-sample delay of the zero-order hold
-  is known and taken out before the fit; the amplifier lag and the structural modes are not.
+  was commanded (the DAC code) to the encoder angle. The known delays, the zero-order hold's half
+  sample and the controller's own sample-to-output delay (`plant.dac_delay_s`), are taken out
+  before the fit; the amplifier lag and the structural modes are not.
 - **The fit** is the in-phase part of 1/G: Re(1/G) = k - J w^2. Coulomb friction acts in
   quadrature with a sinusoidal motion (to first harmonic), so it leaves J alone, except at the
-  low lines where it dominates the motion (stick-slip); those (|Im 1/G| > 0.1 |1/G|) are left
+  low lines where it dominates the motion (stick-slip); those (|Im 1/G| > 0.2 |1/G|) are left
   out, and so are the lines within a factor 3 of a pendulum's resonance. The band where
   1/(J s^2) holds is where the fitted k and the quadrature part are both under 15 % of J w^2;
   the slope (dB/decade) and the phase are measured there.
@@ -44,19 +46,20 @@ from hil.trajectory import sine_segments
 HZ = (10.0, 6.25, 4.0, 2.5, 1.25, 0.625, 0.25, 0.1)
 PERIODS = (4, 4, 4, 3, 2, 2, 1, 1)
 LEAD_PERIODS = 3  # the 10 Hz fade-in from rest
-V_MAX = 0.3  # rad/s: 0.1 Hz then swings 0.48 rad
+SWING_MAX = 0.5  # rad: the path's swing at the lowest line (V <= 0.31 rad/s at 0.1 Hz)
 TORQUE_SHARE = 0.6  # the 10 Hz line uses at most this share of the joint's torque limit
-FRICTION_QUADRATURE = 0.1  # lines where |Im 1/G| > this * |1/G| (friction-dominated) are not fitted
+FRICTION_QUADRATURE = 0.2  # lines where |Im 1/G| > this * |1/G| (friction-dominated) are not fitted
 RESONANCE_FACTOR = 3.0  # nor lines within this factor of a pendulum's resonance
 BAND_SHARE = 0.15  # the 1/(J s^2) band: |k| and |Im 1/G| under this share of J w^2
 PAPER_TOLERANCE = 0.10  # the paper: D(0)'s diagonal within 10 % of the identified J
 
 
 def velocity_amplitude(arm: ArmModel, j: int, hz: tuple[float, ...] = HZ) -> float:
-    """V for joint j (0-based): the top line's torque J w V within TORQUE_SHARE of the limit."""
-    w = 2 * math.pi * max(hz)
-    v = TORQUE_SHARE * float(arm.torque_limit[j]) / (float(arm.J[j]) * w)
-    return min(V_MAX, v, 0.5 * 2 * math.pi * min(hz))
+    """V for joint j (0-based): the top line's torque J w V within TORQUE_SHARE of the limit, and the
+    path's swing V / w at the lowest line at most SWING_MAX."""
+    w = 2 * math.pi * np.asarray(hz)
+    v_torque = TORQUE_SHARE * float(arm.torque_limit[j]) / (float(arm.J[j]) * w.max())
+    return min(v_torque, SWING_MAX * float(w.min()))
 
 
 def excitation_config(base: RunConfig, arm: ArmModel, joint: int, hz: tuple[float, ...] = HZ,
@@ -97,12 +100,14 @@ def frequency_response(q: np.ndarray, tau: np.ndarray, hz: tuple[float, ...], pe
     return out
 
 
-def fit_double_integrator(hz: tuple[float, ...] | np.ndarray, G: np.ndarray, T: float) -> dict[str, Any]:
+def fit_double_integrator(hz: tuple[float, ...] | np.ndarray, G: np.ndarray, T: float,
+                          delay_s: float = 0.0) -> dict[str, Any]:
     """J (and the stiffness k, the quadrature term c) of 1/(J s^2 + c s + k) from G; the band where
-    1/(J s^2) holds, its slope in dB/decade and its phase."""
+    1/(J s^2) holds, its slope in dB/decade and its phase. The known delays, the zero-order hold's
+    half sample and the controller's `delay_s` from sample to output, are taken out first."""
     f = np.asarray(hz, dtype=float)
     w = 2 * math.pi * f
-    Y = 1.0 / (G * np.exp(1j * w * T / 2))  # the zero-order hold's half sample taken out
+    Y = 1.0 / (G * np.exp(1j * w * (T / 2 + delay_s)))
     use = np.abs(Y.imag) <= FRICTION_QUADRATURE * np.abs(Y)
     k, J = _fit_in_phase(w, Y, use)
     if k > 0 and J > 0:
@@ -138,6 +143,13 @@ def _fit_in_phase(w: np.ndarray, Y: np.ndarray, use: np.ndarray) -> tuple[float,
     return float(k), float(J)
 
 
+def gravity_stiffness(model: ArmModel, j: int) -> float:
+    """dg_j/dq_j at home (N m/rad): positive for a joint that hangs as a pendulum there."""
+    dq = np.zeros(model.n)
+    dq[j] = 1e-6
+    return float((gravity(model, dq)[j] - gravity(model, -dq)[j]) / 2e-6)
+
+
 def reference_values(base: RunConfig, arm: ArmModel) -> dict[str, list[float]]:
     """Table 1's J, the model's D(0) diagonal and gravity stiffness dg_j/dq_j at home, and the
     plant's (the emulation knows its own truth)."""
@@ -145,12 +157,7 @@ def reference_values(base: RunConfig, arm: ArmModel) -> dict[str, list[float]]:
     plant = true_arm(arm, base.plant)
 
     def stiffness(model: ArmModel) -> list[float]:
-        out = []
-        for j in range(arm.n):
-            dq = np.zeros(arm.n)
-            dq[j] = 1e-6
-            out.append(float((gravity(model, dq)[j] - gravity(model, -dq)[j]) / 2e-6))
-        return out
+        return [gravity_stiffness(model, j) for j in range(arm.n)]
 
     return {"J_table1": [float(x) for x in arm.J],
             "D0_model": np.diag(mass_matrix(arm, q0)).tolist(),
@@ -171,7 +178,8 @@ def identify(ctx: Context, joints: list[int] | None = None, hz: tuple[float, ...
     for j in joints:
         a = runs[f"joint{j}"].arrays
         G = frequency_response(a["q"][:, j - 1], a["tau_cmd"][:, j - 1], hz, periods, LEAD_PERIODS, T)
-        fits[j] = {**fit_double_integrator(hz, G, T), "G_re": G.real.tolist(), "G_im": G.imag.tolist(),
+        fit = fit_double_integrator(hz, G, T, ctx.base.plant.dac_delay_s)
+        fits[j] = {**fit, "G_re": G.real.tolist(), "G_im": G.imag.tolist(),
                    "velocity_rad_s": runs[f"joint{j}"].config.trajectory.excite_velocity_rad_s,
                    "stopped": bool(runs[f"joint{j}"].faults)}
     figures = [_bode(ctx, j, hz, fits[j], ref) for j in joints]
