@@ -334,9 +334,9 @@ knob's value there. Then kv = {FRACTION:g} kv_max and kp = kv^2/4.
 
 **The mechanism.** The noise is the encoder quantum differenced over one period, 0.048 rad/s,
 broadband up to 250 Hz; kv turns it into a torque J kv n. Below kv_max the link's vibration grows
-about in proportion to kv (the figure's straight lines). Near the loop's stability limit, closed
-through the amplifier lag, the structural mode and the sampling delay, the ratio jumps by an order
-of magnitude and the torque saturates. The sweep trips at {span} of the linearized loop's limit
+about in proportion to kv (the straight part of each curve). Near the loop's stability limit, closed
+through the amplifier lag, the structural mode, the hold and the delay, the ratio jumps by an order
+of magnitude and the torque saturates. The ramp trips at {span} of the linearized loop's limit
 (column "linear stability limit": the plant's mode, lag, delay, inertia and viscous friction,
 without quantization; kv rises {rise:.0f} % over one window). The same ramp on the rigid plant
 (no lag, no mode) trips {rig_span}: its limits are the sampling and the controller's
@@ -344,8 +344,8 @@ sample-to-output delay (linearized: {lo_r:.0f}-{hi_r:.0f} 1/s; 2/T = 1000 1/s wi
 Where the two are far apart the structural mode sets kv_max; where they are close, the delay does.
 
 **Against Table 1.** A mode at f with damping zeta limits kv to roughly 2 zeta (2 pi f) times a
-phase factor (the loop's phase crossover lies below the mode, where the half-sample delays of the
-zero-order hold and of the difference take 60-150 degrees). The plant's modes put that limit
+phase factor (the loop's phase crossover lies below the mode, where the zero-order hold, the
+difference and the sample-to-output delay take much of the phase). The plant's modes put that limit
 {min(over):.1f}-{max(over):.1f} times above Table 1's kv / {FRACTION:g}; the last column gives the mode frequency (same
 damping) that would put {FRACTION:g} kv_max on Table 1's kv (docs/paper/gains.md discusses it).
 
