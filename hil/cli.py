@@ -164,9 +164,9 @@ def parser() -> argparse.ArgumentParser:
                         "one-process reference (bit-identical, a quick look)")
     e.add_argument("--config", default=None, help="run config (TOML); default configs/default.toml")
     e.add_argument("--jobs", type=int, default=2, help="stack runs at once (default 2)")
-    e.add_argument("--rerun", choices=("save", "off"), default=None,
-                   help="save: each run's run.rrd (the default with the stack); off: none (the default with "
-                        "--engine simulate)")
+    e.add_argument("--rerun", choices=("figures", "save", "off"), default=None,
+                   help="figures: a run.rrd for each run a figure is drawn from (the default with the stack); "
+                        "save: for every run; off: none (the default with --engine simulate)")
     e.set_defaults(fn=cmd_experiment)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")

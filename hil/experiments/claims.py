@@ -18,6 +18,7 @@ from hil.experiments.paper import draw_model_errors, emulation, table2
 from hil.experiments.table2 import JOINTS_1_3
 
 THREE = ("CT3", "RCT3", "IJC3")
+SCHEMES = (*THREE, "IJC1", "IJC2")  # what claims 1-6 compare
 CORR_MIN = 0.8  # "looks like": correlation of two signals over the motion
 SHARE_MIN = 0.5  # "dominated by": the term's share of the torque (rms)
 ZERO_MAX = 0.02  # "zero": max |h^| below this fraction of max |D^ u|
@@ -138,8 +139,8 @@ def check_t1(res: dict, ct3: Run) -> dict[int, dict]:
 
 
 def robustness(ctx: Context) -> dict:
-    """T1 under the nine schemes on plants with redrawn mass and inertia errors; claims 1-6 on each."""
-    from hil.config import SCHEMES
+    """T1 on plants with redrawn mass and inertia errors, under the schemes claims 1-6 compare; claims 1-6
+    on each (no recordings: no figure is drawn from these runs)."""
     from hil.experiments.table2 import scheme_results
 
     out = {}
@@ -147,7 +148,7 @@ def robustness(ctx: Context) -> dict:
         me, ie = draw_model_errors(seed)
         base = overrides(ctx.base, {"plant.mass_error": me, "plant.inertia_error": ie})
         runs = ctx.run_many([(f"redraw{seed}_{s}", overrides(base, {"run.scheme": s, "run.trajectory": "T1"}))
-                             for s in SCHEMES])
+                             for s in SCHEMES], figures=())
         res = {s: scheme_results({s: runs[f"redraw{seed}_{s}"]})[s] for s in SCHEMES}
         checks = check_t1(res, runs[f"redraw{seed}_CT3"])
         out[str(seed)] = {"mass_error": me, "inertia_error": ie,
@@ -184,7 +185,7 @@ def run(ctx: Context) -> Outcome:
               "`hil/experiments/claims.py`).\n\n"
               + md_table(["#", "claim", "deciding figure", "holds", "evidence"], rows)
               + f"\nAll hold: {'yes' if held else 'NO'}.\n\n"
-              "Robustness: T1 under the nine schemes again, on plants whose mass and inertia errors are redrawn "
+              f"Robustness: T1 under {', '.join(SCHEMES)} again, on plants whose mass and inertia errors are redrawn "
               f"within the same bounds ({emulation()['model_error_bounds']}); claims 1-6 on each:\n\n"
               + md_table(["seed", "mass_error", "inertia_error", "CT3 pos j1-3", "IJC3 pos j1-3", "claims"], rrows)
               + f"\nAll hold on every redraw: {'yes' if robust_held else 'NO'}.\n\n"

@@ -20,7 +20,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +34,7 @@ from hil.config import RunConfig, dump_config, parse_config
 from hil.sim import trace
 
 ENGINES = ("stack", "simulate")
+RERUN_MODES = ("figures", "save", "off")
 RUN_TIMEOUT_S = 900.0  # one stack run, at most (the stack's own stall watchdog fires long before)
 # Bus ports: one pair per concurrent run, from a block of this process's own (so that two experiments
 # started side by side outside a private namespace do not meet either); tests give their own base.
@@ -119,13 +120,17 @@ class Context:
         self.base = base
         self.engine = engine
         self.jobs = max(1, int(jobs))
-        # Every stack run records its run.rrd (hil run --rerun save) unless told otherwise; the
-        # reference records none by default (it is the quick look).
-        self.rerun = rerun or ("save" if engine == "stack" else "off")
+        # Which runs record their run.rrd (hil run --rerun save): "figures", those an experiment draws
+        # its figures from (a recording costs a stack run about 1.5 s); "save", every run; "off", none.
+        # The reference records none by default (it is the quick look).
+        self.rerun = rerun or ("figures" if engine == "stack" else "off")
+        if self.rerun not in RERUN_MODES:
+            raise ValueError(f"rerun {self.rerun!r}: one of {', '.join(RERUN_MODES)}")
         self.console = console or Console(stderr=True)
         # Shared with sub-experiments (claims): runs already done, outcomes already written.
         self._shared = _shared if _shared is not None else {"runs": {}, "outcomes": {}}
         self.used: dict[str, Run] = {}
+        self._record: set[str] = set()
         self.out.mkdir(parents=True, exist_ok=True)
 
     # -- where things go -------------------------------------------------------------------------
@@ -149,15 +154,17 @@ class Context:
 
     # -- runs ------------------------------------------------------------------------------------
 
-    def run_many(self, jobs: list[tuple[str, RunConfig]]) -> dict[str, Run]:
+    def run_many(self, jobs: list[tuple[str, RunConfig]], figures: Collection[str] | None = None) -> dict[str, Run]:
         """Run every (name, config), lockstep, `self.jobs` at once, each in out/runs/NAME/; a run
-        whose config was already run in this invocation is not run again."""
+        whose config was already run in this invocation is not run again. `figures`: the runs the
+        experiment draws figures from (recorded under rerun "figures"; default all)."""
         names = [n for n, _ in jobs]
         if len(set(names)) != len(names):
             raise ValueError(f"run names must be distinct: {names}")
         cache: dict[str, Run] = self._shared["runs"]
         result: dict[str, Run] = {}
         todo: list[tuple[str, RunConfig, str]] = []
+        self._record = set(names if figures is None else figures)
         for name, cfg in jobs:
             if cfg.run.mode != "lockstep":
                 cfg = overrides(cfg, {"run.mode": "lockstep"})
@@ -203,6 +210,9 @@ class Context:
                     done[name] = run
         return done
 
+    def _records(self, name: str) -> bool:
+        return self.rerun == "save" or (self.rerun == "figures" and name in self._record)
+
     def _run_dir(self, name: str) -> Path:
         d = self.out / "runs" / name
         d.mkdir(parents=True, exist_ok=True)
@@ -220,7 +230,8 @@ class Context:
         cfg = overrides(cfg, {"bus.ctrl.port": port, "bus.wiring.port": port + 1})
         path = d.parent / f"{name}.config.json"
         dump_config(cfg, path)
-        cmd = [sys.executable, "-m", "hil.cli", "run", str(path), "--out", str(d), "--rerun", self.rerun]
+        cmd = [sys.executable, "-m", "hil.cli", "run", str(path), "--out", str(d), "--rerun",
+               "save" if self._records(name) else "off"]
         with open(d.parent / f"{name}.log", "w") as log:
             proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
             try:
@@ -246,7 +257,7 @@ class Context:
         trace.save(tr.arrays, d / trace.TRACES_FILE)
         dump_config(cfg, d / "config.json")
         _write_json(d / "summary.json", summary)
-        if self.rerun != "off":
+        if self._records(name):
             from hil.viz import session
             from hil.viz.final import record_simulation
 

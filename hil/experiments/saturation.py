@@ -86,7 +86,7 @@ def figures(ctx: Context, runs: dict[str, Run], res: dict, limit: np.ndarray, sc
 def run(ctx: Context, scales: tuple[float, ...] = SCALES) -> Outcome:
     jobs = [(name(s, x), overrides(ctx.base, {"run.scheme": s, "run.trajectory": "T1", "trajectory.time_scale": x}))
             for s in SCHEMES for x in scales]
-    runs = ctx.run_many(jobs)
+    runs = ctx.run_many(jobs, figures=[name(s, scales[-1]) for s in SCHEMES])
     limit = np.asarray(load_arm(ctx.base.drive_path).torque_limit, dtype=float)
     res = {n: analyse(r, limit) for n, r in runs.items()}
     ct = [res[name("CT3", x)] for x in scales]

@@ -87,7 +87,7 @@ def figures(ctx: Context, runs: dict[str, Run]) -> list:
 
 def run(ctx: Context, schemes: tuple[str, ...] = SCHEMES) -> Outcome:
     jobs = [(s, overrides(ctx.base, {"run.scheme": s, "run.trajectory": "T1"})) for s in schemes]
-    runs = ctx.run_many(jobs)
+    runs = ctx.run_many(jobs, figures=TABLE2_SCHEMES)
     res = scheme_results(runs)
     results: dict = {"trajectory": "T1", "schemes": res, "paper": table2()}
     figs: list = []
