@@ -318,9 +318,12 @@ def run_experiment(name: str, ctx: Context) -> Outcome:
 # -- helpers experiments share -----------------------------------------------------------------------
 
 def md_table(header: list[str], rows: list[list[object]]) -> str:
-    """A Markdown table; floats as given (format them first)."""
+    """A Markdown table; floats as given (format them first); a | inside a cell is escaped."""
+    def cell(c: object) -> str:
+        return str(c).replace("|", "\\|")
+
     out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(str(c) for c in r) + " |" for r in rows]
+    out += ["| " + " | ".join(cell(c) for c in r) + " |" for r in rows]
     return "\n".join(out) + "\n"
 
 
