@@ -479,3 +479,17 @@ def test_a_babbling_node_in_lockstep_equals_the_reference(stack_runner, tmp_path
     emcy = [sig for _, sig in of(ctrl, "EMCY_JOINT_1")]
     assert [(sig["code"], sig["cycle"]) for sig in emcy] == [(1, 30), (2, 34)]  # miss streak, then safe state
     assert of(ctrl, "RUN_CONTROL")[-2][1]["command"] == 3  # STOP, then SHUTDOWN
+
+
+def test_t1_played_fast_saturates_and_e_stops_like_the_reference(stack_runner, tmp_path: Path) -> None:
+    # hil experiment saturation's fastest case, with a DAC delay of its own: T1 at 5x under CT3 clips the
+    # amplifiers, joint 2's following error passes 1 rad and the supervisor stops the run in the cycle
+    # the reference stops it.
+    out = tmp_path / "fast"
+    rc, s = stack_runner({"trajectory.time_scale": 5.0, "plant.dac_delay_s": 0.0005}, out, scheme="CT3",
+                         trajectory="T1")
+    assert rc == 1 and s["exit"]["status"] == 1, _diag(out)
+    got = assert_equals_reference(out)
+    (stop,) = [e for e in s["events"] if e["kind"] == "fault"]
+    assert stop["text"].startswith("joint_2: following error") and stop["cycle"] == 119
+    assert (np.abs(got["tau_cmd"][:119, 1]) == 80.0).sum() > 20  # joint 2's current limit
