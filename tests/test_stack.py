@@ -496,3 +496,17 @@ def test_open_loop_stepped_sine_in_lockstep_equals_the_reference(stack_runner, t
     got = assert_equals_reference(out)
     assert np.all(got["q_true"][:, [0, 1, 2, 3, 5]] == 0.0)  # locked
     assert np.max(np.abs(got["q_true"][:, 4])) > 1e-3
+
+
+def test_t1_played_fast_saturates_and_e_stops_like_the_reference(stack_runner, tmp_path: Path) -> None:
+    # hil experiment saturation's fastest case, with a DAC delay of its own: T1 at 5x under CT3 clips the
+    # amplifiers, joint 2's following error passes 1 rad and the supervisor stops the run in the cycle
+    # the reference stops it.
+    out = tmp_path / "fast"
+    rc, s = stack_runner({"trajectory.time_scale": 5.0, "plant.dac_delay_s": 0.0005}, out, scheme="CT3",
+                         trajectory="T1")
+    assert rc == 1 and s["exit"]["status"] == 1, _diag(out)
+    got = assert_equals_reference(out)
+    (stop,) = [e for e in s["events"] if e["kind"] == "fault"]
+    assert stop["text"].startswith("joint_2: following error") and stop["cycle"] == 119
+    assert (np.abs(got["tau_cmd"][:119, 1]) == 80.0).sum() > 20  # joint 2's current limit
