@@ -20,7 +20,7 @@ from hil.errors import ConfigError, config_error_from_validation
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 DEFAULT_CONFIG = CONFIGS / "default.toml"
 SCHEMES = tuple(f"{law}{i}" for law in ("IJC", "CT", "RCT") for i in (1, 2, 3))
-TRAJECTORIES = ("T1", "complex", "step")
+TRAJECTORIES = ("T1", "complex", "step", "sines")
 
 PerJoint = list[float]
 RK4_LIMIT = 2.78  # h * |lambda| beyond which RK4 is unstable
@@ -53,6 +53,35 @@ class TrajectorySection(_Strict):
     # For the step: lock every other joint in the plant, as the paper did.
     step_lock_others: bool = True
     complex_amplitude_rad: PerJoint | None = None
+    # T1 and the complex path played this many times faster (velocity x s, acceleration x s^2): the
+    # saturation experiment. The step has no time to scale.
+    time_scale: float = Field(1.0, ge=0.1, le=10.0)
+    # The stepped sine (identification, gain design): on one joint, excite_periods[i] periods of
+    # (excite_velocity_rad_s / w_i) sin(w_i t) at w_i = 2 pi excite_hz[i], one after the other, the
+    # first faded in from rest over excite_lead_periods more; its qdd_d is the excitation.
+    excite_joint: int = Field(1, ge=1, description="1-based")
+    excite_hz: list[float] = Field(default_factory=lambda: [1.0], min_length=1, max_length=64)
+    excite_periods: list[int] = Field(default_factory=lambda: [2], min_length=1, max_length=64)
+    excite_velocity_rad_s: float = Field(0.1, gt=0.0, le=20.0)
+    excite_lead_periods: int = Field(1, ge=0, le=100)
+    excite_lock_others: bool = True
+
+    @model_validator(mode="after")
+    def _excitation(self) -> TrajectorySection:
+        if len(self.excite_periods) != len(self.excite_hz):
+            raise ValueError(f"excite_periods: {len(self.excite_periods)} values for "
+                             f"{len(self.excite_hz)} frequencies in excite_hz")
+        for f in self.excite_hz:
+            if not (math.isfinite(f) and f > 0):
+                raise ValueError(f"excite_hz: {f} must be finite and > 0")
+        for n in self.excite_periods:
+            if not 1 <= n <= 10_000:
+                raise ValueError(f"excite_periods: {n} outside 1..10000")
+        amp = self.excite_velocity_rad_s / (2 * math.pi * min(self.excite_hz))
+        if amp >= 3.1:
+            raise ValueError(f"excite_velocity_rad_s: {self.excite_velocity_rad_s:g} rad/s at "
+                             f"{min(self.excite_hz):g} Hz swings {amp:.3g} rad, outside one encoder revolution")
+        return self
 
     @field_validator("complex_amplitude_rad")
     @classmethod
@@ -70,6 +99,8 @@ class ControllerSection(_Strict):
     # Override Table 1's gains (per joint); omitted = Table 1 from the drive config.
     kp: PerJoint | None = None
     kv: PerJoint | None = None
+    # The gain-design sweep: kv doubles every this many seconds of the run (0 = constant kv).
+    kv_doubling_s: float = Field(0.0, ge=0.0, le=3600.0)
 
     @field_validator("kp", "kv")
     @classmethod
@@ -100,6 +131,9 @@ class PlantSection(_Strict):
     mode_hz: PerJoint = Field(default_factory=lambda: [0.0] * 6)
     mode_damping: PerJoint = Field(default_factory=lambda: [0.05] * 6)
     locked_joints: list[int] = Field(default_factory=list, description="1-based joints held rigidly")
+    # The sampling-to-output delay: the torque computed from cycle k's encoder sample takes effect this long
+    # after it (the previous cycle's is held until then). A whole number of substeps, below the period.
+    dac_delay_s: float = Field(0.0, ge=0.0, le=0.1)
 
     @field_validator("mass_error", "inertia_error")
     @classmethod
@@ -489,6 +523,8 @@ class RunConfig(_Strict):
 
     @model_validator(mode="after")
     def _cross(self) -> RunConfig:
+        if self.run.trajectory in ("step", "sines") and self.trajectory.time_scale != 1.0:
+            raise ValueError(f"trajectory.time_scale: applies to T1 and the complex path, not {self.run.trajectory}")
         if self.sim.wire == "ideal" and (self.plant.encoder_quantization or self.plant.dac_quantization):
             raise ValueError(
                 "sim.wire: 'ideal' carries unquantized values, so set plant.encoder_quantization "
@@ -497,11 +533,20 @@ class RunConfig(_Strict):
         for key in ("encoder_quantization", "dac_quantization"):
             if self.sim.wire == "dbc" and not getattr(self.plant, key):
                 raise ValueError(f"plant.{key}: false needs sim.wire = 'ideal' (the DBC carries 16-bit integers)")
+        nyquist = 0.5 / self.run.period_s
+        if max(self.trajectory.excite_hz) >= nyquist:
+            raise ValueError(f"trajectory.excite_hz: {max(self.trajectory.excite_hz):g} Hz is not below the "
+                             f"sampling's Nyquist frequency ({nyquist:g} Hz)")
         if self.timing.deadline_us > self.run.period_s * 1e6:
             raise ValueError(
                 f"timing.deadline_us: {self.timing.deadline_us:g} us is longer than the period "
                 f"({self.run.period_s * 1e6:g} us)"
             )
+        steps = self.plant.dac_delay_s * self.plant.substeps / self.run.period_s
+        if self.plant.dac_delay_s >= self.run.period_s or abs(steps - round(steps)) > 1e-6:
+            h_ms = 1e3 * self.run.period_s / self.plant.substeps
+            raise ValueError(f"plant.dac_delay_s: {self.plant.dac_delay_s:g} s is not a whole number of substeps "
+                             f"({h_ms:g} ms) below the period")
         # RK4 diverges once h * |lambda| passes about 2.78 (2.785 on the negative real axis,
         # 2.83 on the imaginary one): the amplifier lag (1/tau) and the modes (2 pi f) bound h.
         p = self.plant
@@ -623,8 +668,10 @@ def check_per_joint(cfg: RunConfig, n: int, J: list[float] | None = None) -> Non
     for j in cfg.plant.locked_joints:
         if not 1 <= j <= n:
             raise ConfigError("plant.locked_joints", f"joint {j} outside 1..{n}")
-    if not 1 <= cfg.trajectory.step_joint <= n:
-        raise ConfigError("trajectory.step_joint", f"joint {cfg.trajectory.step_joint} outside 1..{n}")
+    for key in ("step_joint", "excite_joint"):
+        j = getattr(cfg.trajectory, key)
+        if not 1 <= j <= n:
+            raise ConfigError(f"trajectory.{key}", f"joint {j} outside 1..{n}")
     if J is not None:
         p = cfg.plant
         h = cfg.run.period_s / p.substeps
