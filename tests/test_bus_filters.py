@@ -323,3 +323,58 @@ if __name__ == "__main__":
     for spread in (False, True):
         for mode in ("single", "groups", "single", "groups"):
             print(json.dumps(bench(mode, secs, spread=spread)), flush=True)
+
+
+@pytest.mark.usefixtures("private_netns")
+def test_fast_path_reads_several_sockets_in_arrival_order(twenty_per_socket: int) -> None:
+    """hil.bus.fastpath over a bus whose ids span sockets: the frames in the order sent, echoes dropped."""
+    from hil.bus import fastpath
+
+    ids = list(range(0x300, 0x300 + 45))
+    with _bus(45106, ids) as rx, _bus(45106, ids) as tx:
+        assert len(rx.rx_sockets) >= 3
+        p, own = fastpath.port(rx), fastpath.port(tx)
+        assert p is not None and own is not None
+        order = [ids[(k * 7) % len(ids)] for k in range(200)]
+        for k, i in enumerate(order):
+            own.send(i, bytes([k & 0xFF]) * 8, False, False)
+        assert select.select([rx.fileno()], [], [], 1.0)[0] == [rx.fileno()]
+        got = list(iter(p.recv, None))
+        assert [g[0] for g in got] == order
+        assert [g[1][0] for g in got] == [k & 0xFF for k in range(len(order))]
+        assert own.recv() is None and own.dropped == len(order)  # its own echoes
+
+
+@pytest.mark.usefixtures("private_netns")
+def test_bus_tap_lines_equal_python_cans_candump_writer(tmp_path: Path) -> None:
+    """The tap's own candump lines (its fast path) are the ones python-can's CanutilsLogWriter writes."""
+    from hil.bus.log import open_log_writer, read_log
+    from hil.config import load_config
+    from hil.stack.tap import BusTap
+
+    base = load_config()
+    cfg = base.with_overrides(bus={"ctrl": {**base.bus.ctrl.model_dump(), "port": 45107},
+                                   "wiring": {**base.bus.wiring.model_dump(), "port": 45108}})
+    tap = BusTap(cfg, tmp_path)
+    tap.started = None
+    frames = [can.Message(arbitration_id=0x020, data=bytes(range(4)), is_extended_id=False, is_fd=True,
+                          bitrate_switch=True),
+              can.Message(arbitration_id=0x701, data=b"\x01\x02", is_extended_id=False, is_fd=True,
+                          bitrate_switch=False),
+              can.Message(arbitration_id=0x020, data=b"\xAB" * 8, is_extended_id=False),
+              can.Message(arbitration_id=0x020, data=b"", is_extended_id=False, is_remote_frame=True, dlc=0)]
+    with _bus(cfg.bus.ctrl.port, [0x7FF]) as tx:
+        for m in frames:
+            tx.send(m)
+        time.sleep(0.2)
+        assert tap._drain("ctrl") == len(frames)
+    tap.close()
+    got = list(read_log(tmp_path / "ctrl.log"))
+    ref = tmp_path / "ref.log"
+    w = open_log_writer(ref, channel="ctrl")
+    for m in got:
+        w(m)
+    w.stop()
+    assert (tmp_path / "ctrl.log").read_text() == ref.read_text()
+    assert [(m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch, m.is_remote_frame) for m in got] == [
+        (m.arbitration_id, bytes(m.data), m.is_fd, m.bitrate_switch, m.is_remote_frame) for m in frames]

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import socket
 import struct
+from collections import deque
 from collections.abc import Callable
 
 import can
@@ -35,12 +36,20 @@ Received = tuple[int, bytes, float] | None
 
 
 class Port:
-    """Raw frame I/O on one bus: `recv()` never blocks; `send(can_id, data, fd, brs)`."""
+    """Raw frame I/O on one bus: `recv()` never blocks; `send(can_id, data, fd, brs)`.
 
-    def __init__(self, bus: can.BusABC, rx: socket.socket | None, send: Callable[[bytes, int], None],
+    A bus whose accepted ids span several sockets (udp_loopback joins at most
+    igmp_max_memberships groups on one) is read a batch at a time: everything its sockets
+    hold, in kernel arrival order (receive timestamps), as the bus's own merge does, without
+    its MSG_PEEK of every socket for every frame.
+    """
+
+    def __init__(self, bus: can.BusABC, rx: tuple[socket.socket, ...], send: Callable[[bytes, int], None],
                  own: tuple | None) -> None:
         self.bus = bus
         self.rx = rx
+        self._one = rx[0] if len(rx) == 1 else None
+        self._batch: deque[tuple[bytes, float]] = deque()
         self._send = send
         self._own = own  # the source address of our own datagrams (udp), whose echoes are dropped
         self.sent = 0
@@ -48,28 +57,57 @@ class Port:
         self.dropped = 0  # echoes, and frames that are not the stack's (error, remote, extended, short)
 
     def recv(self) -> Received:
-        rx = self.rx
-        if rx is None:
-            return None
+        """The next data frame with an 11-bit id: (can_id, payload, kernel receive time)."""
+        one = self._one
+        while True:
+            if one is not None:  # the common case, inline: one socket
+                try:
+                    raw, anc, _, addr = one.recvmsg(udp.CANFD_MTU, _ANCILLARY, _DONTWAIT)
+                except BlockingIOError:
+                    return None
+                if addr == self._own or len(raw) < 8:
+                    self.dropped += 1
+                    continue
+                ts = _stamp(anc)
+            else:
+                got = self.recv_raw()
+                if got is None:
+                    return None
+                raw, ts = got
+            can_id, length = _HEADER.unpack_from(raw)
+            if can_id & _FLAGS or length > len(raw) - 8:
+                self.dropped += 1
+                continue
+            self.received += 1
+            return can_id, raw[8 : 8 + length], ts
+
+    def recv_raw(self) -> tuple[bytes, float] | None:
+        """The next datagram as the wire carries it (SocketCAN's can_frame or canfd_frame) and its
+        kernel receive time, whatever its flags; None when nothing is queued. Own echoes are dropped."""
+        if self._one is not None:
+            return self._read(self._one)
+        batch = self._batch
+        if not batch:
+            got = []
+            for sock in self.rx:
+                while (d := self._read(sock)) is not None:
+                    got.append(d)
+            if not got:
+                return None
+            got.sort(key=_by_time)
+            batch.extend(got)
+        return batch.popleft()
+
+    def _read(self, sock: socket.socket) -> tuple[bytes, float] | None:
         while True:
             try:
-                raw, anc, _, addr = rx.recvmsg(udp.CANFD_MTU, _ANCILLARY, _DONTWAIT)
+                raw, anc, _, addr = sock.recvmsg(udp.CANFD_MTU, _ANCILLARY, _DONTWAIT)
             except BlockingIOError:
                 return None
             if addr == self._own or len(raw) < 8:
                 self.dropped += 1
                 continue
-            can_id, length = _HEADER.unpack_from(raw)
-            if can_id & _FLAGS or length > len(raw) - 8:
-                self.dropped += 1
-                continue
-            ts = 0.0
-            for level, kind, data in anc:
-                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
-                    sec, nsec = _TIMESPEC.unpack(data)
-                    ts = sec + nsec * 1e-9
-            self.received += 1
-            return can_id, raw[8 : 8 + length], ts
+            return raw, _stamp(anc)
 
     def send(self, can_id: int, data: bytes, fd: bool, brs: bool) -> None:
         if fd:
@@ -83,12 +121,31 @@ class Port:
         self.sent += 1
 
 
+def _stamp(anc: list[tuple[int, int, bytes]]) -> float:
+    """The kernel receive time (SO_TIMESTAMPNS, the only ancillary item the sockets ask for), or 0."""
+    for level, kind, data in anc:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+            sec, nsec = _TIMESPEC.unpack(data)
+            return sec + nsec * 1e-9
+    return 0.0
+
+
+def _by_time(d: tuple[bytes, float]) -> float:
+    return d[1]
+
+
+def channel_label(bus: can.BusABC, default: str) -> str:
+    """The interface column python-can's candump writer gives this bus's frames (the Message's
+    `channel`: udp_loopback's bus name, SocketCAN's device), `default` where there is none."""
+    ch = bus.bus_name if isinstance(bus, udp.LoopbackMulticastBus) else getattr(bus, "channel", None)
+    ch = default if ch is None else ch
+    return f"can{ch}" if isinstance(ch, int) or str(ch).isdigit() else str(ch)
+
+
 def port(bus: can.BusABC) -> Port | None:
     """The fast path of `bus`, or None where only python-can's own recv/send apply."""
     if isinstance(bus, udp.LoopbackMulticastBus):
         socks = bus.rx_sockets
-        if len(socks) > 1:
-            return None  # frames spread over sockets: their order needs the bus's own merge
         tx = bus._tx
         if tx is None:
             return None
@@ -100,7 +157,7 @@ def port(bus: can.BusABC) -> Port | None:
         else:
             def send(frame: bytes, can_id: int) -> None:
                 tx.send(frame)
-        return Port(bus, socks[0] if socks else None, send, bus.source_address)
+        return Port(bus, socks, send, bus.source_address)
     try:
         from can.interfaces.socketcan import SocketcanBus
     except ImportError:  # not Linux
@@ -110,5 +167,5 @@ def port(bus: can.BusABC) -> Port | None:
 
         def send_can(frame: bytes, can_id: int) -> None:
             sock.send(frame)
-        return Port(bus, sock, send_can, None)
+        return Port(bus, (sock,), send_can, None)
     return None

@@ -6,6 +6,12 @@ loses at most its last poll), measures each bus's
 load in every 2 ms cycle, and tells the launcher when the supervisor's START went
 by. It is off the 2 ms path: no node waits for it, it runs at the lowest priority,
 and its sockets' 4 MiB buffers carry it over any stall.
+
+It reads its buses' sockets directly (`hil.bus.fastpath`: SocketCAN's frame layout,
+several sockets merged by receive time) and writes a data frame's candump line itself,
+exactly as python-can's CanutilsLogWriter does; anything else (an error, remote or
+extended frame) goes through python-can's Message and writer. About 4 us a frame
+instead of 9 through `Bus.recv`, which peeks every socket for every frame.
 """
 
 from __future__ import annotations
@@ -13,11 +19,14 @@ from __future__ import annotations
 import json
 import resource
 import signal
+import struct
 import time
 from pathlib import Path
 
 import numpy as np
 
+from hil.bus import fastpath
+from hil.bus import udp_loopback as udp
 from hil.bus.codec import default_codec
 from hil.bus.load import BusLoad
 from hil.bus.log import flush_log, open_log_writer
@@ -31,6 +40,8 @@ TAP_FILE = "bus_tap.json"
 BUSES = ("ctrl", "wiring")
 POLL_S = 0.005
 BATCH = 256
+_HEADER = struct.Struct("<IBB")  # can_id, len, flags: the start of can_frame and canfd_frame
+_PLAIN_FLAGS = 0xE0000000  # EFF, RTR, ERR: a frame with none of them is logged by the fast path
 # Its sockets hold about 4000 cycles' frames: seconds of starvation lose nothing (root: SO_RCVBUFFORCE).
 RCVBUF_BYTES = 64 * 1024 * 1024
 
@@ -46,6 +57,9 @@ class BusTap:
                for b in BUSES}
         self.buses = {b: open_bus(getattr(cfg.bus, b), b, ids[b], rcvbuf=RCVBUF_BYTES) for b in BUSES}
         self.by_fd = {bus.fileno(): b for b, bus in self.buses.items()}
+        # Each bus's sockets, read directly (None: an interface without the fast path, read by python-can).
+        self.ports = {b: fastpath.port(bus) for b, bus in self.buses.items()}
+        self.labels = {b: fastpath.channel_label(bus, b) for b, bus in self.buses.items()}
         # Flushed after every poll: a crash of any node loses nothing, one of the tap itself at most
         # the last 5 ms, and a frame costs no write(2) of its own.
         self.writers = {b: open_log_writer(out / f"{b}.log", channel=b, line_buffered=False) for b in BUSES}
@@ -92,16 +106,59 @@ class BusTap:
 
     def _drain(self, b: str, most: int | None = None) -> int:
         """Log what bus b has queued, at most `most` frames; how many were logged."""
-        bus, writer, load = self.buses[b], self.writers[b], self.load[b]
-        codec, marker = self.codec, self.marker[b]
+        port, writer, load = self.ports[b], self.writers[b], self.load[b]
+        codec, marker, run_control = self.codec, self.marker[b], self.run_control_id
+        write, label, add = writer.file.write, self.labels[b], load.add_frame
         n = 0
-        while (most is None or n < most) and (msg := bus.recv(0.0)) is not None:
+        while most is None or n < most:
+            if port is None:
+                msg = self.buses[b].recv(0.0)
+                if msg is None:
+                    break
+                writer(msg)
+                fid, data, fd, brs = msg.arbitration_id, msg.data, msg.is_fd, msg.bitrate_switch
+            else:
+                got = port.recv_raw()
+                if got is None:
+                    break
+                raw, ts = got
+                fid, length, flags = _HEADER.unpack_from(raw)
+                size = len(raw)
+                fd = size == udp.CANFD_MTU
+                if fd:
+                    plain = length in udp._FD_LENGTHS and not flags & udp._CANFD_ESI
+                else:
+                    plain = size == udp.CAN_MTU and length <= 8
+                if fid & _PLAIN_FLAGS or not plain:
+                    # Not a plain data frame: python-can's own unpacking and writer, exactly.
+                    try:
+                        msg = udp.unpack_frame(raw, ts, label)
+                    except ValueError:
+                        continue
+                    writer(msg)
+                    fid, data, fd, brs = msg.arbitration_id, msg.data, msg.is_fd, msg.bitrate_switch
+                    if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+                        n += 1
+                        self.frames[b] += 1
+                        add(len(data), fd, brs)
+                        continue
+                else:
+                    data = raw[8 : 8 + length]
+                    brs = fd and bool(flags & udp._CANFD_BRS)
+                    # CanutilsLogWriter's line: a time earlier than its first frame's is written as that.
+                    first = writer.last_timestamp
+                    if first is None:
+                        first = writer.last_timestamp = ts or 0.0
+                    if ts < first:
+                        ts = first
+                    if fd:
+                        write(f"({ts:f}) {label} {fid:03X}##{1 if brs else 0}{data.hex().upper()} R\n")
+                    else:
+                        write(f"({ts:f}) {label} {fid:03X}#{data.hex().upper()} R\n")
             n += 1
             self.frames[b] += 1
-            writer(msg)
-            fid = msg.arbitration_id
-            if fid == self.run_control_id:
-                cmd = codec.unpack(fid, msg.data).command
+            if fid == run_control:
+                cmd = codec.unpack(fid, data).command
                 if cmd == COMMANDS["STOP"]:
                     self.stopped[b] = True
                     if b == "ctrl":
@@ -114,13 +171,13 @@ class BusTap:
                 continue
             # The plant republishes its cycle-0 encoders while it waits: that is no cycle. The
             # frame's own cycle number decides, whatever order the tap reads its sockets in.
-            if fid == marker and (b == "ctrl" or codec.unpack(fid, msg.data).cycle > 0):
+            if fid == marker and (b == "ctrl" or codec.unpack(fid, data).cycle > 0):
                 if self.opened[b]:
                     load.end_cycle()
                 else:
                     load.reset_cycle()  # boot traffic before the first cycle
                     self.opened[b] = True
-            load.add(msg)
+            add(len(data), fd, brs)
         return n
 
     def close(self) -> None:
