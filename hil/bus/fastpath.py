@@ -68,7 +68,12 @@ class Port:
                 if addr == self._own or len(raw) < 8:
                     self.dropped += 1
                     continue
-                ts = _stamp(anc)
+                # The one ancillary item these sockets ask for, SO_TIMESTAMPNS, read without a call.
+                if anc and anc[0][1] == _SO_TIMESTAMPNS:
+                    sec, nsec = _TIMESPEC.unpack(anc[0][2])
+                    ts = sec + nsec * 1e-9
+                else:
+                    ts = _stamp(anc)
             else:
                 got = self.recv_raw()
                 if got is None:

@@ -18,6 +18,7 @@ from __future__ import annotations
 import ctypes
 import json
 import multiprocessing
+import multiprocessing.connection
 import os
 import resource
 import signal
@@ -39,6 +40,8 @@ GRACE_S = 3.0
 TAP_DRAIN_S = 30.0
 FINISH_S = 120.0  # the end of the Rerun recording (hil.viz.finisher), at most
 TAP_READY_S = 10.0
+WAIT_POLL_S = 0.02  # before START: how often the launcher looks for START and dead children
+WAIT_IDLE_S = 1.0  # in the run: it sleeps until a child exits, at most this long
 _PR_SET_PDEATHSIG = 1
 PROC_TITLE = "hil-node"
 
@@ -132,7 +135,10 @@ class Stack:
 
     def wait(self) -> tuple[int, str]:
         """Until the supervisor ends the run, or something fails. A node lost before the
-        supervisor's START is on the bus is a failed start."""
+        supervisor's START is on the bus is a failed start.
+
+        It looks every 20 ms until START (to time the start-up); from then on it sleeps until a
+        child exits (their sentinels), so the launcher takes no CPU from the run phase."""
         sup = self.procs["supervisor"]
         while True:
             if self.t_start is None and self.started.is_set():
@@ -154,7 +160,12 @@ class Stack:
                         return EXIT_START_FAILED, f"{name} died before the run started (exit status {rc}); " \
                                                   f"see logs/{name}.log"
                     return EXIT_NODE_DIED, f"{name} died (exit status {rc}); see logs/{name}.log"
-            time.sleep(0.02)
+            if self.t_start is None:
+                time.sleep(WAIT_POLL_S)
+            else:
+                # Only the living: an exited child's sentinel stays readable (a node done before the supervisor).
+                sentinels = [p.sentinel for n, p in self.procs.items() if n != "monitor" and p.exitcode is None]
+                multiprocessing.connection.wait(sentinels, timeout=WAIT_IDLE_S)
 
     def reap(self) -> dict[str, int | None]:
         """Let the nodes finish after SHUTDOWN, then SIGTERM, then SIGKILL; the tap last, once

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import gc
 import json
+import math
 import os
 import resource
 import select
@@ -52,7 +53,11 @@ ALL_BUSES = frozenset({"RUN_CONTROL"})
 MAX_WAIT_S = 0.5  # the longest the loop sleeps without looking at its timers
 Reader = Callable[[], fastpath.Received]
 Writer = Callable[[int, bytes, bool, bool], None]
+# How a received id is handled: its handler, and the DBC's decoder for it (class, struct's unpack or None
+# for a layout that needs cantools, payload length, range checks), looked up once per id at open.
+Route = tuple[Handler, type, Callable[[bytes], tuple] | None, int, tuple[tuple[int, float, float], ...]]
 WAKE_RING = 1 << 16
+_new_tuple = tuple.__new__  # a frame from its unpacked values, as namedtuple's _make does
 
 
 def buses_of(role: str) -> tuple[str, ...]:
@@ -83,8 +88,8 @@ class Shell:
         self.sched = sched or {"policy": "SCHED_OTHER"}
         self.realtime = cfg.run.mode == "realtime"
         self.buses: dict[str, can.BusABC] = {}
-        self.wake: dict[int, tuple[Reader, dict[int, Handler]]] = {}  # fd -> (reader, id -> handler)
-        self.mailboxes: list[tuple[Reader, dict[int, Handler]]] = []
+        self.wake: dict[int, tuple[Reader, dict[int, Route]]] = {}  # fd -> (reader, id -> route)
+        self.mailboxes: list[tuple[Reader, dict[int, Route]]] = []
         self.mailbox_buses: list[can.BusABC] = []
         self.writers: dict[str, Writer] = {}
         self.ports: dict[str, fastpath.Port] = {}
@@ -97,8 +102,9 @@ class Shell:
         self.poll_ids = None if polls_on is None else frozenset(self.codec.frame_id(n) for n in polls_on)
         self.pending: list[tuple[float, list]] = []  # (due, frames) held back in realtime
         self.wall_offset = time.time() - time.monotonic()
-        # From a frame's arrival to this process handling it (scheduling and queueing), in µs.
-        self.wakes_us = np.full(WAKE_RING, np.nan)
+        # From a frame's arrival to this process handling it (scheduling and queueing), in µs: a
+        # Python list (a float stored in a numpy array costs a conversion on the 2 ms path).
+        self.wakes_us = [math.nan] * WAKE_RING
         self.n_wakes = 0
         self.in_run = False
         self.cpu_run = 0.0  # CPU seconds while the node was in RUN
@@ -117,8 +123,8 @@ class Shell:
         for b in bs:
             settings = getattr(self.cfg.bus, b)
 
-            def routes(names: frozenset[str], b: str = b) -> dict[int, Handler]:
-                return {self.codec.frame_id(n): node.handlers[n] for n in names
+            def routes(names: frozenset[str], b: str = b) -> dict[int, Route]:
+                return {self.codec.frame_id(n): self._route_in(n) for n in names
                         if (b == run_control_bus if n in ALL_BUSES else self.bus_of[n] == b)}
 
             wake = routes(node.inputs - mailbox)
@@ -132,6 +138,10 @@ class Shell:
                 mbus = open_bus(settings, f"{b}-mailbox", accept_ids(box))
                 self.mailbox_buses.append(mbus)
                 self.mailboxes.append((self._io(f"{b}-mailbox", mbus)[0], box))
+
+    def _route_in(self, name: str) -> Route:
+        cls, packer, length, checks = self.codec.decoder(self.codec.frame_id(name))
+        return self.node.handlers[name], cls, None if packer is None else packer.unpack, length, checks
 
     def _io(self, name: str, bus: can.BusABC) -> tuple[Reader, Writer]:
         """How the loop reads and writes one bus: its socket directly where it carries SocketCAN's
@@ -182,15 +192,24 @@ class Shell:
             for w in writers:
                 w(can_id, data, fd, brs)
 
-    def _deliver(self, rx: tuple[int, bytes, float], handlers: dict[int, Handler], now: float,
+    def _deliver(self, rx: tuple[int, bytes, float], routes: dict[int, Route], now: float,
                  woke: bool = True) -> None:
         can_id, data, stamp = rx
-        handler = handlers.get(can_id)
-        if handler is None:
+        r = routes.get(can_id)
+        if r is None:
             self.ignored += 1  # single filtering mode: every node sees every frame
             return
+        handler, cls, unpack, length, checks = r
         try:
-            f = self.codec.unpack(can_id, data)
+            # The DBC's decoding, as Codec.unpack does it, without its lookups: the common case inline.
+            if unpack is None or len(data) != length:
+                f = self.codec.unpack(can_id, data)
+            else:
+                vals = unpack(data)
+                for i, lo, hi in checks:
+                    if not lo <= vals[i] <= hi:
+                        self.codec.unpack(can_id, data)  # raises FrameError naming the signal
+                f = _new_tuple(cls, vals)
         except FrameError:
             self.bad_frames += 1
             self.node.timing.bad_frames += 1
@@ -202,7 +221,7 @@ class Shell:
         if not now - 1.0 < arrival <= now:
             arrival = now
         if woke and self.in_run:
-            self.wakes_us[self.n_wakes % WAKE_RING] = (now - arrival) * 1e6
+            self.wakes_us[self.n_wakes & (WAKE_RING - 1)] = (now - arrival) * 1e6
             self.n_wakes += 1
         node = self.node
         node.handled_at = now
@@ -216,18 +235,20 @@ class Shell:
             self.send(out)
 
     def _poll_mailboxes(self) -> None:
-        for recv, handlers in self.mailboxes:
+        monotonic = time.monotonic
+        for recv, routes in self.mailboxes:
             while (rx := recv()) is not None:
-                self._deliver(rx, handlers, time.monotonic(), woke=False)
+                self._deliver(rx, routes, monotonic(), woke=False)
 
     def _drain(self, fd: int) -> None:
-        recv, handlers = self.wake[fd]
+        recv, routes = self.wake[fd]
+        monotonic = time.monotonic
         polled = not self.mailboxes
         while (rx := recv()) is not None:
             if not polled and (self.poll_ids is None or rx[0] in self.poll_ids):
                 self._poll_mailboxes()  # what waited there arrived before the frame that woke us
                 polled = True
-            self._deliver(rx, handlers, time.monotonic())
+            self._deliver(rx, routes, monotonic())
 
     def _flush_pending(self, now: float) -> None:
         """Send the held frames that are due. No spinning: a modeled compute time is kept to
@@ -340,7 +361,7 @@ class Shell:
             if name.endswith("-mailbox"):
                 bus_stats[name] = {"fast_path": True, "fast_received": p.received, "fast_dropped": p.dropped}
         stats["bus"] = bus_stats
-        stats["wake_lateness_us"] = percentiles(self.wakes_us)
+        stats["wake_lateness_us"] = percentiles(np.asarray(self.wakes_us))
         ru = resource.getrusage(resource.RUSAGE_SELF)
         stats["cpu_s"] = {"user": ru.ru_utime, "system": ru.ru_stime}
         stats["cpu_run_s"] = self.cpu_run + _cpu() if self.in_run else self.cpu_run
