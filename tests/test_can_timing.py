@@ -141,3 +141,19 @@ def test_a_babblers_probability_is_seeded(tmp_path: Path) -> None:
     base = simulate(load_config(_cfg(tmp_path, "")))
     w = slice(60, 100)
     assert np.all(base["t_done_us"][w] <= a["t_done_us"][w]) and np.all(a["t_done_us"][w] <= full["t_done_us"][w])
+
+
+def test_remembered_cycles_equal_the_computed_ones(tmp_path: Path) -> None:
+    """Timeline.torque_done_us remembers a cycle's answer by what decides it: the same float as computing it,
+    inside and outside a babbler's window and a slow bus's (seeded, probability < 1), for every heartbeat phase."""
+    from hil.sim.build import build_node, load_run
+
+    faults = BABBLE.replace("every_us = 100.0", "every_us = 700.0\nprobability = 0.5") + (
+        '[[faults]]\nkind = "bitrate"\nat_cycle = 120\ncycles = 60\nprobability = 0.3\nbitrate = 500000\n')
+    cfg, arm, traj = load_run(load_config(_cfg(tmp_path, faults)))
+    tl = build_node("dynamics", cfg, arm, traj, default_codec()).timeline
+    for _ in range(2):  # the second pass answers from what the first remembered
+        for k in range(220):
+            for c in (150.0, 151.5):
+                assert tl.torque_done_us(k, c) == tl.cycle(k, c)[1][-1]
+    assert 0 < len(tl._memo) < 2 * 220

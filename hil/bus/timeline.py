@@ -30,6 +30,7 @@ from hil.bus.settings import BusSettings
 from hil.plant.noise import uniform
 
 SETPOINT_PHASE = 0.6  # of the period: when the supervisor sends the next cycle's setpoints
+MEMO_MAX = 4096  # cycles' answers remembered (a jittered compute time makes every cycle new)
 
 
 @dataclass(frozen=True, slots=True)
@@ -107,6 +108,7 @@ class Timeline:
     hb_ids: dict[str, int] = field(default_factory=dict)  # node name -> node id, for the heartbeats
     babble: tuple[Babble, ...] = ()
     slow: tuple[SlowBus, ...] = ()
+    _memo: dict[tuple, float] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def from_config(cls, codec: Codec, ctrl: BusSettings, n_joints: int, joint_compute_us: float,
@@ -156,5 +158,23 @@ class Timeline:
         return reqs, arbitrate(reqs)
 
     def torque_done_us(self, k: int, dynamics_compute_us: float) -> float:
-        """Microseconds from the start of SYNC to the end of cycle k's TORQUE_CMD."""
+        """Microseconds from the start of SYNC to the end of cycle k's TORQUE_CMD.
+
+        Remembered by what decides it (`_memo_key`): the arbitration costs about 40 us of Python, and
+        in lockstep it is on the critical path of every cycle, while a run has only a few distinct cycles."""
+        key = self._memo_key(k, dynamics_compute_us)
+        if key is not None:
+            done = self._memo.get(key)
+            if done is None:
+                done = self.cycle(k, dynamics_compute_us)[1][-1]
+                if len(self._memo) < MEMO_MAX:
+                    self._memo[key] = done
+            return done
         return self.cycle(k, dynamics_compute_us)[1][-1]
+
+    def _memo_key(self, k: int, dynamics_compute_us: float) -> tuple | None:
+        """Everything `cycle(k, compute)` depends on, or None where a cycle is its own (a babbling node
+        in its window draws its frames per cycle). A new per-cycle effect in `cycle` must appear here."""
+        if any(b.first <= k <= b.last for b in self.babble):
+            return None
+        return self._rates(k), k % self.hb_every, dynamics_compute_us
