@@ -30,6 +30,8 @@ _ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size)
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _DONTWAIT = socket.MSG_DONTWAIT
 _FLAGS = 0xE0000000  # EFF, RTR, ERR: none of them on the stack's frames
+_PACK_FD, _PACK_CLASSIC = udp._FD.pack, udp._CLASSIC.pack
+_FDF, _FDF_BRS = udp._CANFD_FDF, udp._CANFD_FDF | udp._CANFD_BRS
 
 # (can_id, payload, kernel receive time on the wall clock) or None when nothing is queued.
 Received = tuple[int, bytes, float] | None
@@ -116,9 +118,9 @@ class Port:
 
     def send(self, can_id: int, data: bytes, fd: bool, brs: bool) -> None:
         if fd:
-            frame = udp._FD.pack(can_id, len(data), udp._CANFD_FDF | (udp._CANFD_BRS if brs else 0), 0, 0, data)
+            frame = _PACK_FD(can_id, len(data), _FDF_BRS if brs else _FDF, 0, 0, data)
         else:
-            frame = udp._CLASSIC.pack(can_id, len(data), 0, 0, 0, data)
+            frame = _PACK_CLASSIC(can_id, len(data), 0, 0, 0, data)
         try:
             self._send(frame, can_id)
         except OSError as exc:

@@ -61,6 +61,7 @@ class Dynamics(NodeBase):
         self.u = np.zeros(n)
         self.zero = np.zeros(n)
         self.tau = np.zeros(n)
+        self.q_in, self.qd_in, self.u_in = [0.0] * n, [0.0] * n, [0.0] * n
         self.have = [False] * n  # which joint states of `cycle` are in
         self.n_have = 0
         self.cycle = -1
@@ -90,14 +91,16 @@ class Dynamics(NodeBase):
                 return []
             self.cycle = k
             self._clear()
-        self.q[j] = encoder_angle(float(f.enc_count), self.cpr_list[j])
-        self.qd[j] = f.qd_est
-        self.u[j] = f.u
+        # Gathered in Python lists and copied into the kernel's arrays once, when all six are in.
+        self.q_in[j] = encoder_angle(float(f.enc_count), self.cpr_list[j])
+        self.qd_in[j] = f.qd_est
+        self.u_in[j] = f.u
         if not self.have[j]:
             self.have[j] = True
             self.n_have += 1
         if self.n_have == self.n:
             self._clear()
+            self.q[:], self.qd[:], self.u[:] = self.q_in, self.qd_in, self.u_in
             return self._compute(k, now)
         return []
 

@@ -23,6 +23,7 @@ from hil.node import NEVER, Frame, NodeBase, unwrap16
 
 EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE = 0, 1, 2
 MAILBOX_RETRY_S = 0.0002
+_new_tuple = tuple.__new__  # a frame from its values in the DBC's order, as namedtuple's _make does
 
 
 class JointCtrl(NodeBase):
@@ -58,6 +59,9 @@ class JointCtrl(NodeBase):
         self.mailbox = frozenset({"SETPOINT" + sfx, *(("ENCODER" + sfx,) if self.realtime else ())})
         self.polls_on = frozenset({"SYNC"})  # what waits there is needed at SYNC only
         self._State, self._Dac = codec.frame("JOINT_STATE" + sfx), codec.frame("DAC" + sfx)
+        # Built positionally on the 2 ms path (no keyword parsing), so the layout is checked once here.
+        if self._State._fields != ("cycle", "enc_count", "qd_est", "u") or self._Dac._fields != ("cycle", "code"):
+            raise ValueError(f"JOINT_STATE/DAC in the DBC have signals {self._State._fields}/{self._Dac._fields}")
         self.code_field = f"tau_code_{joint}"
         # Setpoints arrive a cycle ahead: keep a small ring indexed by cycle (Python floats: no
         # numpy scalars on the 2 ms path).
@@ -188,7 +192,7 @@ class JointCtrl(NodeBase):
         if k < self.n_cycles:
             tr = self.tr
             tr["enc"][k], tr["q"][k], tr["qd_est"][k], tr["u"][k] = self.enc, q, self.qd_est, self.u
-        out: list[Frame] = [self._State(cycle=k & 0xFFFF, enc_count=self.enc, qd_est=self.qd_est, u=self.u)]
+        out: list[Frame] = [_new_tuple(self._State, (k & 0xFFFF, self.enc, self.qd_est, self.u))]
         if self.safe:
             out.append(self._write_dac(k, self._safe_code(q)))
         elif self.scheme.uses_dynamics:
@@ -205,7 +209,7 @@ class JointCtrl(NodeBase):
         self.last_code = code
         if 0 <= k < self.n_cycles:
             self.tr["code"][k] = code
-        return self._Dac(cycle=k & 0xFFFF, code=code)
+        return _new_tuple(self._Dac, (k & 0xFFFF, code))
 
     def _on_torque(self, f: Frame, now: float) -> list[Frame]:
         k = unwrap16(f.cycle, max(self.cycle, 0))

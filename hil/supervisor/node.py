@@ -94,7 +94,8 @@ class Supervisor(NodeBase):
         # Python floats: indexing numpy arrays on the 2 ms path would make numpy scalars.
         self._q, self._qd, self._qdd = traj.q.tolist(), traj.qd.tolist(), traj.qdd.tolist()
         self.cycle = -1
-        self.seen = np.zeros(self.n + 1, dtype=bool)  # six joint states, then the torque frame
+        # Six joint states, then the torque frame: a Python list (a numpy reduction per frame costs more).
+        self.seen = [False] * (self.n + 1)
         self.t0 = 0.0
         self.t_boot: float | None = None
         self.t_finish = 0.0
@@ -149,8 +150,7 @@ class Supervisor(NodeBase):
         in realtime at `SETPOINT_PHASE` of the period, after the torques, so that they do
         not wake the joint controllers while those race the 1 ms deadline."""
         self.cycle = k
-        self.seen[:] = False
-        self.seen[self.n] = not self.uses_dynamics
+        self.seen = [False] * self.n + [not self.uses_dynamics]
         out: list[Frame] = [self._Sync(cycle=k), *self.periodic_heartbeat(k)]
         if self.realtime:
             self.setpoints_due = k + 1
@@ -246,7 +246,7 @@ class Supervisor(NodeBase):
         if unwrap16(f.cycle, max(self.cycle, 0)) != self.cycle:
             return []
         self.seen[self.n if j is None else j] = True
-        if not self.seen.all():
+        if not all(self.seen):
             return []
         self.timing.record(self.cycle, 0.0, 0.0)
         self.t_progress = now
