@@ -121,6 +121,9 @@ class NodeBase:
         self.handled_at = 0.0
         # Before a timer the shell sleeps to this much ahead, then spins (a punctual timer).
         self.spin_s = 0.0
+        # Set by a handler that left bookkeeping for after its frames are out (`flush`): the shell
+        # calls `flush` once it has sent them; elsewhere the node does it on its next need.
+        self.unflushed = False
         self.hb_every = 25
         self.idle_due = 0.0
         self._Heartbeat = codec.frame(f"HEARTBEAT_{self.label}")
@@ -203,6 +206,10 @@ class NodeBase:
         """Frames sent once the node is up, before the run."""
         self.state = "READY"
         return [self.heartbeat()]
+
+    def flush(self) -> None:
+        """Bookkeeping a handler left for after its frames are out (`unflushed`)."""
+        self.unflushed = False
 
     def traces(self) -> dict[str, np.ndarray]:
         """This node's recorded signals, one row per cycle."""

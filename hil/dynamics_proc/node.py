@@ -67,6 +67,7 @@ class Dynamics(NodeBase):
         self.cycle = -1
         self.sync_cycle = -1
         self.sync_time = 0.0
+        self.recorded = (0, 0.0)  # the cycle whose torque split is still to be recorded, and its t_done
         self.cpr = arm.encoder_counts
         # Load the compiled kernel now, not on the first cycle's deadline.
         rnea_k(arm.P, self.q, self.qd, self.u, 1.0, self.ws.W, self.tau)
@@ -100,6 +101,7 @@ class Dynamics(NodeBase):
             self.n_have += 1
         if self.n_have == self.n:
             self._clear()
+            self.flush()  # the last cycle's torque split, before its inputs are overwritten
             self.q[:], self.qd[:], self.u[:] = self.q_in, self.qd_in, self.u_in
             return self._compute(k, now)
         return []
@@ -141,11 +143,18 @@ class Dynamics(NodeBase):
         self.timing.record(k, (now - self.sync_time) * 1e6 if self.realtime else 0.0, exec_us)
         out: list[Frame] = [self._Torque._make((k & 0xFFFF, int(min(round(t_done), 65535)), *codes))]
         if 0 <= k < self.n_cycles:
-            self._record(k, t_done)
+            # The torque split is recorded once the frame is out (`flush`), off the deadline path.
+            self.recorded = (k, t_done)
+            self.unflushed = True
         return out
 
+    def flush(self) -> None:
+        if self.unflushed:
+            self.unflushed = False
+            self._record(*self.recorded)
+
     def _record(self, k: int, t_done: float) -> None:
-        # The torque split of the paper's Figs. 18-20; after the frame is out, off the deadline path.
+        # The torque split of the paper's Figs. 18-20 (three more RNEA passes).
         P, W, tr = self.arm.P, self.ws.W, self.tr
         tr["tau_ct"][k] = self.tau
         g = tr["tau_gravity"][k]
@@ -160,4 +169,5 @@ class Dynamics(NodeBase):
         tr["t_done_us"][k] = t_done
 
     def traces(self) -> dict[str, np.ndarray]:
+        self.flush()
         return dict(self.tr)

@@ -230,9 +230,11 @@ class Shell:
             delay, node.send_delay_s = node.send_delay_s, 0.0
             if out and self.realtime:
                 self.pending.append((arrival + delay, out))
-                return
+                out = None
         if out:
             self.send(out)
+        if node.unflushed:
+            node.flush()  # what the handler left for after its frames are out
 
     def _poll_mailboxes(self) -> None:
         monotonic = time.monotonic
