@@ -4,14 +4,10 @@ The launcher reads only this table: what runs, in which order it starts, and how
 is scheduled. In realtime every node runs SCHED_FIFO at its priority (where the OS
 permits it, see `hil.stack.sched`), with distinct priorities, because processes at
 one FIFO priority stall each other, and each receiver below its senders: the
-supervisor above the joint controllers above the plant and the coprocessor. The
+supervisor above the joint controllers above the coprocessor above the plant. The
 coprocessor then runs only once no joint controller is runnable, so it reads all six
 joint states in one wake-up, and the plant reads all six DAC codes in one
-(measured-here.md: 2 context switches a cycle instead of 5). The coprocessor sits
-below the plant too: in lockstep the plant's encoder counts wake the joint controllers
-one by one, and a coprocessor above the plant would wake for each of their states
-(3.4 wake-ups a cycle measured, instead of about 1); in realtime the two never compete
-(the plant runs after the torques). The bus tap, like a CAN
+(measured-here.md: 2 context switches a cycle instead of 5). The bus tap, like a CAN
 analyser on the bus, is a separate process at the lowest priority, off the 2 ms path.
 
 The launcher forks every row from one process that has imported hil and loaded the
@@ -52,7 +48,7 @@ PROCESSES: tuple[Process, ...] = (
     Process("monitor", "CAN analyser's trace window: the run, live, in Rerun", 1, nice=19, kind="monitor"),
     Process("plant", "the arm's physics behind the DAC/encoder wiring", 40),
     *(Process(f"joint_{j}", f"TMS-320 joint controller {j}", 60 - j) for j in range(1, 7)),
-    Process("dynamics", "Marinc Newton-Euler coprocessor", 35),
+    Process("dynamics", "Marinc Newton-Euler coprocessor", 50),
     # Last: it starts the run once every other node's heartbeat says READY.
     Process("supervisor", "M68000 supervisor", 80),
 )
