@@ -51,7 +51,7 @@ class Port:
         self.bus = bus
         self.rx = rx
         self._one = rx[0] if len(rx) == 1 else None
-        self._batch: deque[tuple[bytes, float]] = deque()
+        self._batch: deque[tuple[bytes, float, int]] = deque()
         self._send = send
         self._own = own  # the source address of our own datagrams (udp), whose echoes are dropped
         self.sent = 0
@@ -80,7 +80,7 @@ class Port:
                 got = self.recv_raw()
                 if got is None:
                     return None
-                raw, ts = got
+                raw, ts, _ = got
             can_id, length = _HEADER.unpack_from(raw)
             if can_id & _FLAGS or length > len(raw) - 8:
                 self.dropped += 1
@@ -88,9 +88,10 @@ class Port:
             self.received += 1
             return can_id, raw[8 : 8 + length], ts
 
-    def recv_raw(self) -> tuple[bytes, float] | None:
-        """The next datagram as the wire carries it (SocketCAN's can_frame or canfd_frame) and its
-        kernel receive time, whatever its flags; None when nothing is queued. Own echoes are dropped."""
+    def recv_raw(self) -> tuple[bytes, float, int] | None:
+        """The next datagram as the wire carries it (SocketCAN's can_frame or canfd_frame), its kernel
+        receive time and recvmsg's flags (SocketCAN: MSG_DONTROUTE on a frame sent from this host),
+        whatever its frame flags; None when nothing is queued. Own echoes are dropped."""
         if self._one is not None:
             return self._read(self._one)
         batch = self._batch
@@ -105,16 +106,16 @@ class Port:
             batch.extend(got)
         return batch.popleft()
 
-    def _read(self, sock: socket.socket) -> tuple[bytes, float] | None:
+    def _read(self, sock: socket.socket) -> tuple[bytes, float, int] | None:
         while True:
             try:
-                raw, anc, _, addr = sock.recvmsg(udp.CANFD_MTU, _ANCILLARY, _DONTWAIT)
+                raw, anc, flags, addr = sock.recvmsg(udp.CANFD_MTU, _ANCILLARY, _DONTWAIT)
             except BlockingIOError:
                 return None
             if addr == self._own or len(raw) < 8:
                 self.dropped += 1
                 continue
-            return raw, _stamp(anc)
+            return raw, _stamp(anc), flags
 
     def send(self, can_id: int, data: bytes, fd: bool, brs: bool) -> None:
         if fd:
@@ -137,7 +138,7 @@ def _stamp(anc: list[tuple[int, int, bytes]]) -> float:
     return 0.0
 
 
-def _by_time(d: tuple[bytes, float]) -> float:
+def _by_time(d: tuple[bytes, float, int]) -> float:
     return d[1]
 
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import resource
 import signal
+import socket
 import struct
 import time
 from pathlib import Path
@@ -42,6 +43,7 @@ POLL_S = 0.005
 BATCH = 256
 _HEADER = struct.Struct("<IBB")  # can_id, len, flags: the start of can_frame and canfd_frame
 _PLAIN_FLAGS = 0xE0000000  # EFF, RTR, ERR: a frame with none of them is logged by the fast path
+_FROM_HERE = socket.MSG_DONTROUTE  # SocketCAN sets it on a received frame that this host sent
 # Its sockets hold about 4000 cycles' frames: seconds of starvation lose nothing (root: SO_RCVBUFFORCE).
 RCVBUF_BYTES = 64 * 1024 * 1024
 
@@ -121,7 +123,7 @@ class BusTap:
                 got = port.recv_raw()
                 if got is None:
                     break
-                raw, ts = got
+                raw, ts, rx_flags = got
                 fid, length, flags = _HEADER.unpack_from(raw)
                 size = len(raw)
                 fd = size == udp.CANFD_MTU
@@ -135,6 +137,7 @@ class BusTap:
                         msg = udp.unpack_frame(raw, ts, label)
                     except ValueError:
                         continue
+                    msg.is_rx = not rx_flags & _FROM_HERE
                     writer(msg)
                     fid, data, fd, brs = msg.arbitration_id, msg.data, msg.is_fd, msg.bitrate_switch
                     if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
@@ -151,10 +154,12 @@ class BusTap:
                         first = writer.last_timestamp = ts or 0.0
                     if ts < first:
                         ts = first
+                    # Received, or (SocketCAN) sent from this host: python-can's is_rx, candump's R/T.
+                    eol = " T\n" if rx_flags & _FROM_HERE else " R\n"
                     if fd:
-                        write(f"({ts:f}) {label} {fid:03X}##{1 if brs else 0}{data.hex().upper()} R\n")
+                        write(f"({ts:f}) {label} {fid:03X}##{1 if brs else 0}{data.hex().upper()}{eol}")
                     else:
-                        write(f"({ts:f}) {label} {fid:03X}#{data.hex().upper()} R\n")
+                        write(f"({ts:f}) {label} {fid:03X}#{data.hex().upper()}{eol}")
             n += 1
             self.frames[b] += 1
             if fid == run_control:
