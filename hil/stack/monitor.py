@@ -43,6 +43,7 @@ from hil.viz import layout as lay
 
 POLL_S = 0.02
 FLUSH_S = 0.2
+CPU_SAMPLE_S = 0.05  # each process's CPU time is sampled this often (CPU per cycle between samples)
 LIVE_PART = "live.rrd"
 RECORD_FILE = "monitor.json"
 COMMAND_NAMES = {v: k for k, v in COMMANDS.items()}
@@ -441,15 +442,20 @@ class Monitor:
             self.error = traceback.format_exc()
             print(f"hil monitor: no recording: {self.error}", file=sys.stderr)
         t_flush = time.monotonic() + FLUSH_S
+        t_cpu = time.monotonic() + CPU_SAMPLE_S
         try:
             while not (self.stopping or self.shutdown):
                 time.sleep(POLL_S)
                 for b in lay.BUSES:
                     self.drain(b)
                 now = time.monotonic()
+                if now >= t_cpu and self.rec is not None:
+                    # More often than the flush: in a fast lockstep run the stack keeps both CPUs busy and
+                    # this low-priority process gets few turns; each sample is a few /proc reads.
+                    t_cpu = now + CPU_SAMPLE_S
+                    self.sample_cpu()
                 if now >= t_flush and self.rec is not None:
                     t_flush = now + FLUSH_S
-                    self.sample_cpu()
                     # A cycle is complete once the one after next has begun on both buses (a late frame
                     # of the last one may still be on its way; the tap logs one bus after the other, so
                     # the wiring log may lag the control log by seconds when the machine is loaded).
