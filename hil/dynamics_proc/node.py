@@ -68,12 +68,14 @@ class Dynamics(NodeBase):
         self.u = np.zeros(n)
         self.zero = np.zeros(n)
         self.tau = np.zeros(n)
+        self.q_in, self.qd_in, self.u_in = [0.0] * n, [0.0] * n, [0.0] * n
         self.have = [False] * n  # which joint states of `cycle` are in
         self.n_have = 0
         self.cycle = -1
         self.computed = -1  # the last cycle whose torques went out
         self.sync_cycle = -1
         self.sync_time = 0.0
+        self.recorded = (0, 0.0)  # the cycle whose torque split is still to be recorded, and its t_done
         self.cpr = arm.encoder_counts
         # Node faults (lockstep plan): a joint controller away sends no state; this cycle is computed on
         # its last one (stale), and said on the bus when that starts (EMCY 34) and ends (EMCY 0).
@@ -105,9 +107,11 @@ class Dynamics(NodeBase):
             return []
         if not self._begin(k):
             return []
-        self.q[j] = encoder_angle(float(f.enc_count), self.cpr_list[j])
-        self.qd[j] = f.qd_est
-        self.u[j] = f.u
+        # Gathered in Python lists and copied into the kernel's arrays once, at the compute; a joint whose
+        # state is missing keeps its last good one there (stale).
+        self.q_in[j] = encoder_angle(float(f.enc_count), self.cpr_list[j])
+        self.qd_in[j] = f.qd_est
+        self.u_in[j] = f.u
         return self._take(j, k, now)
 
     def _begin(self, k: int) -> bool:
@@ -186,6 +190,8 @@ class Dynamics(NodeBase):
         return self.periodic_heartbeat(self.sync_cycle)
 
     def _compute(self, k: int, now: float) -> list[Frame]:
+        self.flush()  # the last cycle's torque split, before its inputs are overwritten
+        self.q[:], self.qd[:], self.u[:] = self.q_in, self.qd_in, self.u_in
         t0 = time.perf_counter()
         self.last_done = k
         P, W = self.arm.P, self.ws.W
@@ -221,11 +227,18 @@ class Dynamics(NodeBase):
         if self.away and any(self.stale_streak):
             out += self._stale_ended(k)
         if 0 <= k < self.n_cycles:
-            self._record(k, t_done)
+            # The torque split is recorded once the frame is out (`flush`), off the deadline path.
+            self.recorded = (k, t_done)
+            self.unflushed = True
         return out
 
+    def flush(self) -> None:
+        if self.unflushed:
+            self.unflushed = False
+            self._record(*self.recorded)
+
     def _record(self, k: int, t_done: float) -> None:
-        # The torque split of the paper's Figs. 18-20; after the frame is out, off the deadline path.
+        # The torque split of the paper's Figs. 18-20 (three more RNEA passes).
         P, W, tr = self.arm.P, self.ws.W, self.tr
         tr["tau_ct"][k] = self.tau
         g = tr["tau_gravity"][k]
@@ -240,4 +253,5 @@ class Dynamics(NodeBase):
         tr["t_done_us"][k] = t_done
 
     def traces(self) -> dict[str, np.ndarray]:
+        self.flush()
         return dict(self.tr)

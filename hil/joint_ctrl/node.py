@@ -35,6 +35,7 @@ EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE, EMCY_BAD_FRAME, EMCY_SYNC_LOST =
 # (E2E CRC or range check), or a second one or one from an older cycle (the `cycle` counter check).
 RX_LOST, RX_INVALID, RX_STALE = 1, 2, 4
 MAILBOX_RETRY_S = 0.0002
+_new_tuple = tuple.__new__  # a frame from its values in the DBC's order, as namedtuple's _make does
 
 
 class JointCtrl(NodeBase):
@@ -85,6 +86,10 @@ class JointCtrl(NodeBase):
         self.polls_on = frozenset({"SYNC"})  # what waits there is needed at SYNC only
         self._State, self._Dac = codec.frame("JOINT_STATE" + sfx), codec.frame("DAC" + sfx)
         self.torque_id = codec.frame_id("TORQUE_CMD")
+        # Built positionally on the 2 ms path (no keyword parsing), so the layout is checked once here.
+        state_layout = ("cycle", "enc_count", "qd_est", "u", "crc")
+        if self._State._fields != state_layout or self._Dac._fields != ("cycle", "code"):
+            raise ValueError(f"JOINT_STATE/DAC in the DBC have signals {self._State._fields}/{self._Dac._fields}")
         self.code_field = f"tau_code_{joint}"
         # Setpoints arrive a cycle ahead: keep a small ring indexed by cycle (Python floats: no
         # numpy scalars on the 2 ms path).
@@ -321,7 +326,8 @@ class JointCtrl(NodeBase):
         if k < self.n_cycles:
             tr = self.tr
             tr["enc"][k], tr["q"][k], tr["qd_est"][k], tr["u"][k] = self.enc, q, self.qd_est, self.u
-        out: list[Frame] = [self._State(cycle=k & 0xFFFF, enc_count=self.enc, qd_est=self.qd_est, u=self.u)]
+        # The E2E CRC is 0 here: the codec seals it when the frame is packed.
+        out: list[Frame] = [_new_tuple(self._State, (k & 0xFFFF, self.enc, self.qd_est, self.u, 0))]
         if check:
             out.append(self._encoder_fault(k, check))
         if self.safe:
@@ -380,7 +386,7 @@ class JointCtrl(NodeBase):
         self.last_done = k
         if 0 <= k < self.n_cycles:
             self.tr["code"][k] = code
-        return self._Dac(cycle=k & 0xFFFF, code=code)
+        return _new_tuple(self._Dac, (k & 0xFFFF, code))
 
     def _on_torque(self, f: Frame, now: float) -> list[Frame]:
         k = unwrap16(f.cycle, max(self.cycle, 0))

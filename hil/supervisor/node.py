@@ -131,7 +131,8 @@ class Supervisor(NodeBase):
         # Python floats: indexing numpy arrays on the 2 ms path would make numpy scalars.
         self._q, self._qd, self._qdd = traj.q.tolist(), traj.qd.tolist(), traj.qdd.tolist()
         self.cycle = -1
-        self.seen = np.zeros(self.n + 1, dtype=bool)  # six joint states, then the torque frame
+        # Six joint states, then the torque frame: a Python list (a numpy reduction per frame costs more).
+        self.seen = [False] * (self.n + 1)
         self.t0 = 0.0
         self.t_boot: float | None = None
         self.t_finish = 0.0
@@ -188,8 +189,8 @@ class Supervisor(NodeBase):
         in realtime at `SETPOINT_PHASE` of the period, after the torques, so that they do
         not wake the joint controllers while those race the 1 ms deadline."""
         self.cycle = k
-        self.seen[:] = False
-        self.seen[self.n] = not self.uses_dynamics
+        # A Python list: the barrier's test on every frame is `all`, not a numpy reduction.
+        self.seen = [False] * self.n + [not self.uses_dynamics]
         if self.plan.any_away and not self.realtime:
             # The nodes away in this cycle send nothing: the barrier does not wait for them.
             for j in range(self.n):
@@ -390,7 +391,7 @@ class Supervisor(NodeBase):
 
     def _barrier(self, now: float) -> list[Frame]:
         """Lockstep: once the cycle's traffic is complete, the next cycle (or the stop)."""
-        if not self.seen.all():
+        if not all(self.seen):
             return []
         self.timing.record(self.cycle, 0.0, 0.0)
         self.t_progress = now
