@@ -174,6 +174,11 @@ class TimingSection(_Strict):
     # SCHED_FIFO at the process table's priorities. "auto" (and true) use it where the OS permits it
     # (root, or CAP_SYS_NICE), the summary says which each process got; false: SCHED_OTHER.
     sched_fifo: bool | Literal["auto"] = "auto"
+    # When the amplifiers take a new torque (plant.dac_delay_s after the encoder sample). "compute": when the
+    # scheme's torque is ready, as on the real computer: under CT and RCT at the deadline (the joint
+    # controllers apply the coprocessor's torque, or their miss policy, then), under IJC after the joint
+    # controller's own J u (joint_compute_us), each to the nearest plant substep. "fixed": plant.dac_delay_s.
+    dac_latch: Literal["compute", "fixed"] = "fixed"
     # Realtime: the supervisor sleeps to this long before a release, then spins to it. Under
     # SCHED_FIFO the sleep alone is punctual; under SCHED_OTHER 300 us helps (measured-here.md).
     spin_us: float = Field(0.0, ge=0.0, le=2000.0)
@@ -302,6 +307,8 @@ class RunConfig(_Strict):
                 f"timing.deadline_us: {self.timing.deadline_us:g} us is longer than the period "
                 f"({self.run.period_s * 1e6:g} us)"
             )
+        if self.timing.dac_latch == "compute" and self.plant.dac_delay_s != 0.0:
+            raise ValueError("plant.dac_delay_s: set by timing.dac_latch = 'compute'; use 'fixed' to give it")
         steps = self.plant.dac_delay_s * self.plant.substeps / self.run.period_s
         if self.plant.dac_delay_s >= self.run.period_s or abs(steps - round(steps)) > 1e-6:
             h_ms = 1e3 * self.run.period_s / self.plant.substeps

@@ -99,6 +99,8 @@ def base() -> RunConfig:
 
 def ideal(base: RunConfig, plant: dict | None = None, **sections: dict) -> RunConfig:
     """Quantizers off on the rigid, error-free plant, plus `plant` and any other sections."""
+    # The DAC delay as given (RIGID: none), not the scheme's compute time (the default's "compute" latch).
+    sections["timing"] = {"dac_latch": "fixed", **sections.get("timing", {})}
     return base.with_overrides(plant={**RIGID, **UNQUANTIZED, **(plant or {})}, sim={"wire": "ideal"}, **sections)
 
 
@@ -160,8 +162,10 @@ def _options(base: RunConfig) -> dict[str, tuple[RunConfig, int | None, bool]]:
         "coulomb": (ideal(base, {"coulomb_nm": p.coulomb_nm}), None, False),
         "structural_modes": (ideal(base, {"mode_hz": p.mode_hz, "mode_damping": p.mode_damping}), None, False),
         "amplifier_lag": (ideal(base, {"amp_time_constant_s": p.amp_time_constant_s}), None, False),
-        "dac_delay": (ideal(base, {"dac_delay_s": p.dac_delay_s}), None, False),
+        "dac_delay": (ideal(base, {"dac_delay_s": 0.001}), None, False),
         "dac_delay_short": (ideal(base, {"dac_delay_s": 0.00025}), None, False),
+        # the default's latch: CT at its 1 ms deadline, IJC at once (the scheme runs below cover both)
+        "dac_latch_compute": (ideal(base, run={"scheme": "RCT2"}, timing={"dac_latch": "compute"}), None, False),
         "velocity_filter": (ideal(base, controller={"velocity_filter_hz": 40.0}), None, False),
         "gain_override": (ideal(base, controller={"kp": kp, "kv": [2 * math.sqrt(x) for x in kp]}), None, False),
         "locked_joints": (ideal(base, {"locked_joints": [1, 4, 6]}), 800, False),

@@ -55,7 +55,9 @@ def _run(arm: hil.ArmModel, cfg: PlantSection, substeps: int, tau: np.ndarray) -
     [
         # The default plant's 0.3 ms amplifier lag makes RK4 diverge below 3 substeps.
         ("default", (4, 8, 16), 64),
-        ("rigid", (1, 2, 4, 8), 32),
+        # From 2: at h = 2 ms the stiffest friction (joint 3's Coulomb smoothed over 0.01 rad/s,
+        # C / (eps J) = 230 1/s, h lambda = 0.46) is not yet in RK4's fourth-order range.
+        ("rigid", (2, 4, 8), 32),
     ],
 )
 def test_rk4_converges(which: str, substeps: tuple[int, ...], ref_substeps: int, arm: hil.ArmModel,

@@ -146,12 +146,36 @@ def test_dac_delay_must_be_whole_substeps() -> None:
     from hil.config import load_config
     from hil.errors import ConfigError
 
-    cfg = load_config()
+    cfg = load_config().with_overrides(timing={"dac_latch": "fixed"})
     with pytest.raises(ConfigError, match=r"plant\.dac_delay_s"):
         cfg.with_overrides(plant={"dac_delay_s": 0.0003})  # 8 substeps of 0.25 ms
     with pytest.raises(ConfigError, match=r"plant\.dac_delay_s"):
         cfg.with_overrides(plant={"dac_delay_s": 0.002})  # a whole period
     assert cfg.with_overrides(plant={"dac_delay_s": 0.00075}).plant.dac_delay_s == 0.00075
+
+
+@pytest.mark.parametrize(("scheme", "deadline_us", "joint_us", "want"),
+                         [("CT3", 1000.0, 30.0, 0.001), ("RCT1", 1000.0, 30.0, 0.001), ("IJC3", 1000.0, 30.0, 0.0),
+                          ("CT2", 600.0, 30.0, 0.0005), ("IJC2", 1000.0, 200.0, 0.00025)])
+def test_dac_latch_compute_is_when_the_torque_is_ready(scheme: str, deadline_us: float, joint_us: float,
+                                                       want: float) -> None:
+    """timing.dac_latch = "compute": the deadline under CT and RCT, the joint's own compute under IJC, to the
+    nearest 0.25 ms substep; the effective config states it as a fixed delay."""
+    from hil.config import load_config
+    from hil.sim.build import load_run
+
+    cfg = load_config().with_overrides(run={"scheme": scheme}, timing={"dac_latch": "compute",
+                                       "deadline_us": deadline_us, "joint_compute_us": joint_us})
+    eff, _, _ = load_run(cfg)
+    assert eff.timing.dac_latch == "fixed" and eff.plant.dac_delay_s == pytest.approx(want, abs=1e-15)
+
+
+def test_dac_latch_compute_refuses_a_given_delay() -> None:
+    from hil.config import load_config
+    from hil.errors import ConfigError
+
+    with pytest.raises(ConfigError, match=r"plant\.dac_delay_s"):
+        load_config().with_overrides(timing={"dac_latch": "compute"}, plant={"dac_delay_s": 0.0005})
 
 
 # -- the amplifier and the structural mode ---------------------------------------------------------------------

@@ -20,7 +20,8 @@ ZERO6 = [0.0] * 6
 # No model error, no friction, no amplifier lag, no structural modes, no DAC delay.
 RIGID = dict(mass_error=ZERO6, inertia_error=ZERO6, viscous_nms=ZERO6, coulomb_nm=ZERO6,
              amp_time_constant_s=0.0, mode_hz=ZERO6, encoder_noise_counts=0.0, dac_delay_s=0.0)
-IDEAL = dict(plant=dict(RIGID, encoder_quantization=False, dac_quantization=False), sim=dict(wire="ideal"))
+IDEAL = dict(plant=dict(RIGID, encoder_quantization=False, dac_quantization=False), sim=dict(wire="ideal"),
+             timing=dict(dac_latch="fixed"))
 
 
 @pytest.fixture(scope="module")
@@ -223,9 +224,14 @@ def test_slow_dynamics_misses_counted(base: RunConfig, schemes: dict[str, Trace]
         assert np.all(out[policy]["code"] == 0.0)
         # Home to rounding: the true arm's gravity at home is 1e-30 N m (not exactly 0) on joints 1-2.
         assert np.abs(out[policy]["q_true"]).max() < 1e-20
-    # ijc applies J u3 itself on every cycle: exactly the IJC3 run.
+    # ijc applies J u3 itself on every cycle: exactly the IJC3 run, latched where CT's torques are (at the
+    # deadline: timing.dac_latch = "compute" gives IJC3 alone no delay).
+    late = out["ijc"].config.plant.dac_delay_s
+    assert late == 0.001
+    ijc3 = simulate(base.with_overrides(run={"scheme": "IJC3"}, timing={"dac_latch": "fixed"},
+                                        plant={"dac_delay_s": late})).arrays
     for k in ("code", "q_true", "qd_true", "tau_cmd"):
-        assert np.array_equal(out["ijc"][k], schemes["IJC3"][k], equal_nan=True), k
+        assert np.array_equal(out["ijc"][k], ijc3[k], equal_nan=True), k
 
 
 @pytest.fixture(scope="module")

@@ -486,8 +486,8 @@ def test_t1_played_fast_saturates_and_e_stops_like_the_reference(stack_runner, t
     # amplifiers, joint 2's following error passes 1 rad and the supervisor stops the run in the cycle
     # the reference stops it.
     out = tmp_path / "fast"
-    rc, s = stack_runner({"trajectory.time_scale": 5.0, "plant.dac_delay_s": 0.0005}, out, scheme="CT3",
-                         trajectory="T1")
+    rc, s = stack_runner({"trajectory.time_scale": 5.0, "timing.dac_latch": "fixed", "plant.dac_delay_s": 0.0005},
+                         out, scheme="CT3", trajectory="T1")
     assert rc == 1 and s["exit"]["status"] == 1, _diag(out)
     got = assert_equals_reference(out)
     (stop,) = [e for e in s["events"] if e["kind"] == "fault"]

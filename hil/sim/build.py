@@ -6,6 +6,7 @@ from hil.arm.model import ArmModel, load_arm
 from hil.bus.codec import Codec, default_codec
 from hil.bus.timeline import Timeline
 from hil.config import RunConfig, check_per_joint
+from hil.control.laws import parse_scheme
 from hil.dynamics_proc.node import Dynamics
 from hil.errors import ConfigError
 from hil.joint_ctrl.node import JointCtrl
@@ -30,8 +31,19 @@ def make_trajectory(cfg: RunConfig, n: int) -> Trajectory:
     return by_name(name, n, dt, time_scale=tc.time_scale)
 
 
+def dac_delay_s(cfg: RunConfig) -> float:
+    """The DAC delay timing.dac_latch = "compute" implies: the deadline under CT and RCT, the joint
+    controller's compute time under IJC, to the nearest plant substep."""
+    ready_us = cfg.timing.deadline_us if parse_scheme(cfg.run.scheme).uses_dynamics else cfg.timing.joint_compute_us
+    h = cfg.run.period_s / cfg.plant.substeps
+    return min(round(ready_us * 1e-6 / h), cfg.plant.substeps - 1) * h
+
+
 def effective_config(cfg: RunConfig, n: int) -> RunConfig:
-    """Apply what a trajectory implies (the step locks the other joints in the plant)."""
+    """Apply what a trajectory implies (the step locks the other joints in the plant) and the DAC delay
+    the scheme's compute time implies (timing.dac_latch = "compute")."""
+    if cfg.timing.dac_latch == "compute":
+        cfg = cfg.with_overrides(timing={"dac_latch": "fixed"}, plant={"dac_delay_s": dac_delay_s(cfg)})
     if cfg.run.trajectory == "step" and cfg.trajectory.step_lock_others and not cfg.plant.locked_joints:
         others = [j for j in range(1, n + 1) if j != cfg.trajectory.step_joint]
         return cfg.with_overrides(plant={"locked_joints": others})

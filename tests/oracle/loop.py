@@ -241,9 +241,13 @@ def from_config(cfg: Any, substeps: int = 16) -> Loop:
         raise ValueError(f"the oracle has no trajectory {r.trajectory!r}")
     if p.encoder_noise_counts:
         raise ValueError("the oracle has no encoder noise")
-    delay = p.dac_delay_s * substeps / T
+    delay_s = p.dac_delay_s
+    if cfg.timing.dac_latch == "compute":  # when the torque is ready, to hil's nearest substep
+        ready = (cfg.timing.deadline_us if law != "IJC" else cfg.timing.joint_compute_us) * 1e-6
+        delay_s = round(ready * p.substeps / T) * T / p.substeps
+    delay = delay_s * substeps / T
     if abs(delay - round(delay)) > 1e-9:
-        raise ValueError(f"the oracle's {substeps} substeps do not divide the DAC delay {p.dac_delay_s} s")
+        raise ValueError(f"the oracle's {substeps} substeps do not divide the DAC delay {delay_s} s")
     fc = c.velocity_filter_hz
     arr = lambda key: np.asarray(drive[key], dtype=float)  # noqa: E731
     return Loop(
