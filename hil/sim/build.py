@@ -39,11 +39,15 @@ def dac_delay_s(cfg: RunConfig) -> float:
     return min(round(ready_us * 1e-6 / h), cfg.plant.substeps - 1) * h
 
 
+def dac_latched(cfg: RunConfig) -> RunConfig:
+    """timing.dac_latch = "compute" as the fixed plant.dac_delay_s it implies for the run's scheme."""
+    if cfg.timing.dac_latch != "compute":
+        return cfg
+    return cfg.with_overrides(timing={"dac_latch": "fixed"}, plant={"dac_delay_s": dac_delay_s(cfg)})
+
+
 def effective_config(cfg: RunConfig, n: int) -> RunConfig:
-    """Apply what a trajectory implies (the step locks the other joints in the plant) and the DAC delay
-    the scheme's compute time implies (timing.dac_latch = "compute")."""
-    if cfg.timing.dac_latch == "compute":
-        cfg = cfg.with_overrides(timing={"dac_latch": "fixed"}, plant={"dac_delay_s": dac_delay_s(cfg)})
+    """Apply what a trajectory implies (the step locks the other joints in the plant)."""
     if cfg.run.trajectory == "step" and cfg.trajectory.step_lock_others and not cfg.plant.locked_joints:
         others = [j for j in range(1, n + 1) if j != cfg.trajectory.step_joint]
         return cfg.with_overrides(plant={"locked_joints": others})
@@ -62,7 +66,7 @@ def load_run(cfg: RunConfig) -> tuple[RunConfig, ArmModel, Trajectory]:
         return _last[1]
     arm = load_arm(cfg.drive_path)
     check_per_joint(cfg, arm.n, list(arm.J))
-    eff = effective_config(cfg, arm.n)
+    eff = effective_config(dac_latched(cfg), arm.n)
     traj = make_trajectory(eff, arm.n)
     if eff.faults:
         from hil.faults import check_faults
