@@ -230,8 +230,8 @@ def test_ct_under_saturation_goes_unstable_and_the_limit_e_stop_stops_it_inside_
 
 
 def test_without_a_margin_the_arm_leaves_its_limits_before_the_stop(tmp_path: Path) -> None:
-    # The same run with joint limits of +-3.14 rad and no margin: the stop comes when the reported position
-    # is past the limit, one cycle after the arm itself is; the margin is what keeps it inside.
+    # The same run with joint limits of +-3.14 rad and no margin: the arm is past its limit before any stop
+    # can see it; the margin is what keeps it inside.
     drive = tmp_path / "wide.toml"
     text = (CONFIGS / "dd_arm2.toml").read_text().replace('urdf = "dd_arm2.urdf"',
                                                            f'urdf = "{(CONFIGS / "dd_arm2.urdf").as_posix()}"')
@@ -242,8 +242,13 @@ def test_without_a_margin_the_arm_leaves_its_limits_before_the_stop(tmp_path: Pa
     tr, s = _sim(tmp_path, f'[arm]\ndrive = "{drive.as_posix()}"\n' + WIDE_FE
                  + "limit_margin_rad = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]\n" + SAT)
     ran = _ran(tr)
-    assert [e["kind"] for e in s["events"]].count("limit") == 1
-    assert tr["q_true"][:ran + 1, 1].max() > 3.14
+    q2 = tr["q_true"][:ran + 1, 1]
+    out = np.flatnonzero(np.abs(q2) > 3.14)
+    assert out.size  # the arm leaves its limits
+    # A stop, if one comes, comes after: a cycle late at best, and not at all once the joint passes
+    # +-pi between two readings (the absolute encoder's reading wraps there).
+    stops = [e["cycle"] for e in s["events"] if e["kind"] == "limit"]
+    assert not stops or stops[0] >= out[0]
 
 
 def test_the_default_run_never_saturates_nor_trips_a_check() -> None:
@@ -311,10 +316,10 @@ def test_bad_sensor_fault_configs_exit_2_naming_the_key(tmp_path: Path, capsys: 
 
 @pytest.mark.parametrize(("name", "detected", "latency", "stopped"), [
     ("encoder_glitch", 600, 0, 601),
-    ("encoder_stuck", 238, 88, 239),
-    ("dac_stuck", 847, 447, 847),
-    ("amp_saturation", 150, 150, 790),
-    ("payload_change", 378, 78, 426),
+    ("encoder_stuck", 240, 90, 241),
+    ("dac_stuck", 867, 467, 867),
+    ("amp_saturation", 150, 150, 804),
+    ("payload_change", 377, 77, 426),
 ])
 def test_the_shipped_examples_do_what_docs_faults_md_says(name: str, detected: int, latency: int, stopped: int) -> None:
     s = simulate(load_config(CONFIGS / "faults" / f"{name}.toml")).summary()

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from hil.arm.drive import count_difference, dac_code, encoder_angle
+from hil.arm.drive import count_difference, dac_code, dac_torque, encoder_angle
 from hil.arm.model import ArmModel
 from hil.bus.codec import Codec
 from hil.config import RunConfig
@@ -347,9 +347,11 @@ class JointCtrl(NodeBase):
     def _check_encoder(self, k: int) -> int:
         """The plausibility of this cycle's fresh count against the last ones (CHECK_*, 0 if plausible):
         a second difference no torque the joint has could cause in one cycle is a jump; no count change
-        for `stuck_cycles` while the torque this controller asks for its joint's own acceleration (J u,
-        the last cycle's) is large, a stuck encoder. J u, not the code: under CT the code also holds the
-        coprocessor's gravity and coupling torques, large on a joint at rest or mechanically locked."""
+        for `stuck_cycles` while both the torque this controller asks for its joint's own acceleration
+        (J u, the last cycle's) and the torque its DAC sends (the last code) are large, a stuck encoder.
+        J u alone would trip where CT's coupling torques cancel it in the code (a joint that really
+        stands still while its neighbours swing), the code alone on a joint at rest or mechanically
+        locked (under CT it holds gravity and coupling torques there)."""
         if self.prev_enc is None:
             return 0
         consecutive = k - self.prev_enc_cycle == 1
@@ -359,7 +361,8 @@ class JointCtrl(NodeBase):
             found = CHECK_JUMP
             self.jump = abs(d - self.prev_step)
         self.prev_step = d if consecutive and not found else None
-        if consecutive and d == 0.0 and abs(self.J * self.u) >= self.stuck_nm:
+        if consecutive and d == 0.0 and abs(self.J * self.u) >= self.stuck_nm and \
+                abs(dac_torque(self.last_code, self.fs, self.bits)) >= self.stuck_nm:
             self.stuck_n += 1
         else:
             self.stuck_n = 0
