@@ -103,7 +103,9 @@ def print_faults(s: dict, console: Console | None = None, max_events: int = 12) 
         con.print(t)
     # The launcher's events (injections on the wall clock, deaths, restarts) carry no cycle.
     events = [e for e in s.get("events") or [] if e.get("kind") in _SHOWN_EVENTS and (e.get("cycle") or 0) >= 0]
-    if faults or any(e.get("kind") != "run" for e in events):
+    # Without faults, only a run a safety reaction stopped lists its events (a realtime run's start-up
+    # deadline misses alone are no news).
+    if faults or any(e.get("kind") in ("fault", "limit") for e in events):
         for e in events[:max_events]:
             when = (f"cycle {e['cycle']:>5}" if e.get("cycle") is not None
                     else f"wall {e.get('wall_s', 0.0):>6.2f} s")

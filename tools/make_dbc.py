@@ -40,10 +40,9 @@ HB_STATE = {**STATE, 5: "BOOT"}
 EMCY_CODE = {
     0: "NONE",
     1: "DEADLINE_MISS",
-    2: "FRAME_LOST",
+    2: "SAFE_STATE",  # a joint controller's watchdog latched its safe state (no valid torque)
     3: "BAD_FRAME",
     4: "SATURATION",
-    5: "WATCHDOG",
     6: "INTERNAL",
     # Sensor checks and the supervisor's joint limits (hil.faults.sensors).
     16: "ENCODER_JUMP",

@@ -221,6 +221,11 @@ class Codec:
     def info(self, name: str) -> FrameInfo:
         return self._frame(name).info
 
+    def choices(self, name: str, signal: str) -> dict[str, int]:
+        """A signal's value table in the DBC (its `VAL_` line): value name -> value."""
+        sig = self._frame(name).dbc.get_signal_by_name(signal)
+        return {str(v): int(k) for k, v in (sig.choices or {}).items()}
+
     def frame_id(self, name: str) -> int:
         return self._frame(name).info.frame_id
 

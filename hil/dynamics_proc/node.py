@@ -17,6 +17,7 @@ import numpy as np
 from hil.arm.drive import dac_code, encoder_angle
 from hil.arm.kernels import rnea_k
 from hil.arm.model import ArmModel
+from hil.bus import emcy
 from hil.bus.codec import Codec
 from hil.bus.timeline import Timeline
 from hil.config import RunConfig
@@ -24,7 +25,7 @@ from hil.control.laws import parse_scheme
 from hil.faults.nodes import EMCY_STATE_MISSING, node_plan
 from hil.node import Frame, NodeBase, unwrap16
 
-EMCY_BAD_FRAME = 3
+EMCY_BAD_FRAME = emcy.BAD_FRAME
 # What the `state_rx` trace marks for a cycle and joint: its JOINT_STATE missing (lockstep's virtual deadline:
 # computed with the stale state), invalid (E2E CRC or range check: the same), or a second one or one of an
 # older cycle (the `cycle` counter check: discarded).
@@ -175,7 +176,7 @@ class Dynamics(NodeBase):
         out: list[Frame] = []
         for j, n in enumerate(self.stale_streak):
             if n and not (0 <= k < self.n_cycles and self.tr["state_missing"][k, j]):
-                out.append(self.emcy(0, k, j + 1, min(n, 255)))
+                out.append(self.emcy(emcy.NONE, k, j + 1, min(n, 255)))
                 self.stale_streak[j] = 0
         return out
 

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from hil.bus import emcy
 from hil.bus.codec import Codec
 from hil.config import BusOffFault, CrashFault, HangFault, NodeFault, RestartFault, RunConfig, SlowFault
 from hil.errors import ConfigError
@@ -39,9 +40,9 @@ KINDS = ("crash", "hang", "slow", "restart", "bus_off")
 ABSENT_KINDS = ("crash", "hang", "restart", "bus_off")
 BUS_OFF_RECOVERY_BITS = 128 * 11  # a CAN controller waits 128 x 11 recessive bits before it rejoins the bus
 # EMCY codes (the DBC's, tools/make_dbc.py): the joint controllers' SYNC watchdog is hil.joint_ctrl's 32.
-EMCY_BUS_OFF_RECOVERED = 33
-EMCY_STATE_MISSING = 34  # the coprocessor computed on a stale joint state
-EMCY_NODE_LOST, EMCY_NODE_BACK = 35, 36  # the supervisor's: a peer's heartbeat lost, and back
+EMCY_BUS_OFF_RECOVERED = emcy.BUS_OFF_RECOVERED
+EMCY_STATE_MISSING = emcy.STATE_MISSING  # the coprocessor computed on a stale joint state
+EMCY_NODE_LOST, EMCY_NODE_BACK = emcy.NODE_LOST, emcy.NODE_BACK  # the supervisor's: a peer's heartbeat lost, and back
 # In lockstep the supervisor is the run's clock (SYNC): without it no cycle passes, so its faults are
 # realtime only, and it is never restarted (the run's state lives in it). The plant is not a node of
 # the control computer (its faults are the sensor and actuator kinds).

@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from hil.bus import emcy
 from hil.bus.codec import Codec
 from hil.config import (
     AmpSaturationFault,
@@ -51,11 +52,11 @@ SensorFault = (EncoderNoiseFault | EncoderGlitchFault | EncoderStuckFault | DacS
 # EMCY codes of this family (configs/hil.dbc, tools/make_dbc.py). SATURATION: info 0 when a joint's
 # amplifier starts limiting, n > 0 when it has not limited for SAT_CLEAR_CYCLES: the episode lasted n
 # cycles (255: 255 or more), the frame's cycle the first one clear.
-EMCY_SATURATION = 4
+EMCY_SATURATION = emcy.SATURATION
 SAT_CLEAR_CYCLES = 10  # a flag that chatters at the limit is one episode, not one report per cycle
-EMCY_ENCODER_JUMP = 16
-EMCY_ENCODER_STUCK = 17
-EMCY_JOINT_LIMIT = 18
+EMCY_ENCODER_JUMP = emcy.ENCODER_JUMP
+EMCY_ENCODER_STUCK = emcy.ENCODER_STUCK
+EMCY_JOINT_LIMIT = emcy.JOINT_LIMIT
 # The joint controllers' `enc_check` trace: what their plausibility check found in a cycle.
 CHECK_JUMP, CHECK_STUCK = 1, 2
 # The supervisor's `estop` trace: why it stopped the run, in the cycle it stopped.

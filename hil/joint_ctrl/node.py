@@ -16,6 +16,7 @@ import numpy as np
 
 from hil.arm.drive import count_difference, dac_code, dac_torque, encoder_angle
 from hil.arm.model import ArmModel
+from hil.bus import emcy
 from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import commanded_acceleration, parse_scheme
@@ -30,7 +31,8 @@ from hil.faults.sensors import (
 )
 from hil.node import NEVER, STATES, Frame, NodeBase, unwrap16
 
-EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE, EMCY_BAD_FRAME, EMCY_SYNC_LOST = 0, 1, 2, 3, 32
+EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE, EMCY_BAD_FRAME, EMCY_SYNC_LOST = (
+    emcy.NONE, emcy.DEADLINE_MISS, emcy.SAFE_STATE, emcy.BAD_FRAME, emcy.SYNC_LOST)
 # What the `torque_rx` trace marks for a cycle: its TORQUE_CMD missing (lockstep's virtual deadline), invalid
 # (E2E CRC or range check), or a second one or one from an older cycle (the `cycle` counter check).
 RX_LOST, RX_INVALID, RX_STALE = 1, 2, 4

@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.arm.drive import encoder_angle
+from hil.bus import emcy
 from hil.bus.codec import default_codec
 from hil.bus.load import frame_time_s
 from hil.config import RunConfig
@@ -49,7 +50,6 @@ RECORD_FILE = "monitor.json"
 COMMAND_NAMES = {v: k for k, v in COMMANDS.items()}
 STOP, SHUTDOWN = COMMANDS["STOP"], COMMANDS["SHUTDOWN"]
 END_WAIT_S = 5.0  # after SHUTDOWN on the control bus, the longest wait for the tap to log the wiring bus's
-EMCY_TEXT = {0: "error reset", 1: "deadline missed"}
 MAX_EVENTS = 10_000
 CPU_OF = lay.CPU_OF
 
@@ -268,9 +268,10 @@ class Monitor:
 
     def on_emcy(self, f: tuple, ts: float, j: int) -> None:
         node = type(f).NAME[len("EMCY_"):].lower()
-        what = f"error reset after {f.info} cycles" if f.code == 0 else EMCY_TEXT.get(f.code, f"code {f.code}")
+        what = f"error reset after {f.info} cycles" if f.code == emcy.NONE else emcy.TEXT.get(f.code, f"code {f.code}")
         joint = f" joint {f.joint}" if f.joint else ""
-        self._event(int(f.cycle), "INFO" if f.code == 0 else "WARN", f"EMCY {node}{joint}: {what} (cycle {f.cycle})")
+        level = "INFO" if f.code == emcy.NONE else "WARN"
+        self._event(int(f.cycle), level, f"EMCY {node}{joint}: {what} (cycle {f.cycle})")
 
     def _event(self, k: int, level: str, text: str) -> None:
         if self.n_events < MAX_EVENTS:

@@ -18,12 +18,12 @@ from __future__ import annotations
 import numpy as np
 
 from hil.arm.drive import encoder_angle
+from hil.bus import emcy
 from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.control.laws import parse_scheme
 from hil.faults.nodes import EMCY_NODE_BACK, EMCY_NODE_LOST, node_plan
 from hil.faults.sensors import EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK, EMCY_JOINT_LIMIT, EMCY_SATURATION
-from hil.joint_ctrl.node import EMCY_BAD_FRAME
 from hil.node import COMMANDS, IDLE_S, NEVER, NODE_IDS, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
 from hil.trajectory import Trajectory
 
@@ -31,17 +31,11 @@ SETPOINT_PHASE = 0.6  # realtime: setpoints go out at 60 % of the period, after 
 START_DELAY_S = 0.02  # realtime: cycle 0 starts this long after START, once every node has it
 STATS_WAIT_S = 2.0  # after the run: how long to wait for every node's STATS before SHUTDOWN
 STATS_POLL_S = 0.005
-EMCY_TEXT = {1: "deadline missed", 2: "watchdog: no valid torque, safe state",
-             EMCY_SATURATION: "amplifier saturated (current limit)",
-             EMCY_ENCODER_JUMP: "encoder jump (implausible reading): zero torque latched",
-             EMCY_ENCODER_STUCK: "encoder stuck (no count change under a large torque): zero torque latched",
-             EMCY_BAD_FRAME: "bad frame (E2E CRC or range check failed)",
-             32: "watchdog: no SYNC, safe state", 33: "back on the bus after bus-off",
-             34: "joint state missing: computed on its last one"}
-EMCY_SAFE_STATE = 2
+EMCY_TEXT = emcy.TEXT
+EMCY_SAFE_STATE = emcy.SAFE_STATE
 # A joint that reports one of these no longer follows the trajectory: the supervisor e-stops (its
 # safe state for no torque or no SYNC, or an encoder it cannot trust).
-ESTOP_CODES = frozenset({EMCY_SAFE_STATE, 32, EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK})
+ESTOP_CODES = frozenset({EMCY_SAFE_STATE, emcy.SYNC_LOST, EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK})
 # The `estop` trace: why the run was stopped, in the cycle it was (hil.faults.sensors.STOP_REASONS).
 STOP_FOLLOWING, STOP_SAFE_STATE, STOP_LIMIT, STOP_HEARTBEAT, STOP_STALLED = 1, 2, 3, 4, 5
 MAX_EVENTS = 10_000
@@ -448,7 +442,7 @@ class Supervisor(NodeBase):
 
     def on_emcy(self, f: Frame, now: float) -> list[Frame]:
         peer = self.emcy_names[f.NAME]
-        what = f"error reset after {f.info} cycles" if f.code == 0 else EMCY_TEXT.get(f.code, f"code {f.code}")
+        what = f"error reset after {f.info} cycles" if f.code == emcy.NONE else EMCY_TEXT.get(f.code, f"code {f.code}")
         if f.code == EMCY_SATURATION and f.info:
             what = f"amplifier saturation ended after {f.info}{'+' if f.info == 255 else ''} cycles"
         if len(self.events) < MAX_EVENTS:
