@@ -237,6 +237,10 @@ class TimingSection(_Strict):
     # Realtime: the supervisor sleeps to this long before a release, then spins to it. Under
     # SCHED_FIFO the sleep alone is punctual; under SCHED_OTHER 300 us helps (measured-here.md).
     spin_us: float = Field(0.0, ge=0.0, le=2000.0)
+    # Realtime: hold /dev/cpu_dma_latency at 0 for the run (Linux PM QoS), so that an idle CPU polls
+    # instead of halting and a wake-up does not start cold, as cyclictest does by default. "auto"
+    # (and true): where it is permitted (root); the summary says whether it was held; false: never.
+    idle_poll: bool | Literal["auto"] = "auto"
 
 
 BUS_DEFAULTS: dict[str, dict[str, object]] = {

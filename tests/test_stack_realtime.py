@@ -8,10 +8,13 @@ loses or delays torques in realtime mode fails it. The nodes run at SCHED_FIFO w
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 from conftest import run_diagnostics as _diag
+
+from hil.stack.sched import DMA_LATENCY
 
 pytestmark = pytest.mark.stack
 
@@ -41,3 +44,6 @@ def test_realtime_torques_are_on_time_at_a_generous_period(stack_runner, tmp_pat
     late = {nd["name"]: nd["misses"] for nd in s["nodes"] if nd["misses"]}
     assert d["misses"] == 0 and d["joint_misses"] == [0] * 6 and not late, (d, late, _diag(out))
     assert d["torque_latency_us"]["max"] < d["deadline_us"]
+    # The idle CPUs polled for the run where it is permitted (root), and the summary says which.
+    ip = s["idle_poll"]
+    assert ip["requested"] is True and ip["held"] == (os.geteuid() == 0 and os.path.exists(DMA_LATENCY)), ip

@@ -381,6 +381,9 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
     signal.signal(signal.SIGINT, signal.default_int_handler)
     signal.signal(signal.SIGTERM, signal.default_int_handler)
     stack = Stack(cfg, out, con)
+    from hil.stack.sched import IdlePoll
+
+    idle = IdlePoll(cfg)  # realtime: idle CPUs poll for the run (timing.idle_poll)
     if viz.plan is None:
         stack.skip.add("monitor")
     con.print(f"hil run: {cfg.run.scheme} on {cfg.run.trajectory}, {cfg.run.mode}, "
@@ -400,6 +403,7 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
     finally:
         t_end = time.monotonic()
         codes = stack.reap()
+        idle.close()
     pids = {n: p.pid for n, p in stack.procs.items() if p.pid is not None}
     summary = collect(cfg, out, pids)
     stop = next((e["text"] for e in reversed(summary.get("events", [])) if e.get("kind") == "run"
@@ -407,6 +411,7 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
     if rc == EXIT_NODE_DIED and stop != "stop: done":
         why = f"{why}: {stop[len('stop: '):]}"  # what the supervisor stopped on (a node lost, a safe state)
     summary["exit"] = {"status": rc, "reason": why, "node_exit_codes": codes}
+    summary["idle_poll"] = idle.record
     if stack.unplanned is not None:
         summary["exit"]["node"] = stack.unplanned[0]
     if stack.replaced:

@@ -13,6 +13,7 @@ in fewer wake-ups, and other load on the machine cannot stall it (measured here:
 from __future__ import annotations
 
 import os
+import struct
 
 from hil.config import RunConfig
 from hil.stack.processes import Process
@@ -38,3 +39,34 @@ def apply_scheduling(cfg: RunConfig, proc: Process) -> dict:
         got["fifo_refused"] = str(exc)
         return got
     return {"policy": "SCHED_FIFO", "priority": proc.priority}
+
+
+DMA_LATENCY = "/dev/cpu_dma_latency"
+
+
+class IdlePoll:
+    """Realtime: the run's CPUs kept out of deep idle (`timing.idle_poll`). Writing 0 to
+    /dev/cpu_dma_latency is a PM QoS request that holds while the file stays open: idle CPUs then
+    poll, and a node woken by a frame does not first wait for its CPU to leave a halt (on this VM the
+    difference is most of a wake-up's cost, measured-here.md). The request ends with the launcher."""
+
+    def __init__(self, cfg: RunConfig, path: str = DMA_LATENCY) -> None:
+        self.fd: int | None = None
+        self.record: dict = {"requested": cfg.run.mode == "realtime" and cfg.timing.idle_poll is not False,
+                             "held": False, "why": None}
+        if not self.record["requested"]:
+            self.record["why"] = "lockstep" if cfg.run.mode != "realtime" else "timing.idle_poll = false"
+            return
+        try:
+            self.fd = os.open(path, os.O_WRONLY)
+            os.write(self.fd, struct.pack("i", 0))
+        except OSError as exc:
+            self.close()
+            self.record["why"] = f"{path}: {exc.strerror or exc}"
+            return
+        self.record["held"] = True
+
+    def close(self) -> None:
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
