@@ -151,6 +151,20 @@ def run_diagnostics(out: Path) -> str:
     return "\n".join(parts)
 
 
+def wait_for_syncs(proc: subprocess.Popen, out: Path, syncs: int, deadline: float, poll_s: float = 0.1) -> None:
+    """Until the run has put `syncs` SYNC frames (id 0x020) in its (line-buffered) bus log, before the
+    monotonic `deadline`; fails if `hil run` ends first."""
+    import time
+
+    while True:
+        assert proc.poll() is None, f"hil run ended early ({proc.returncode})\n{run_diagnostics(out)}"
+        assert time.monotonic() < deadline, "the run did not start"
+        ctrl_log = out / "ctrl.log"
+        if ctrl_log.exists() and ctrl_log.read_text().count(" 020#") >= syncs:
+            return
+        time.sleep(poll_s)
+
+
 def kill_group(proc: subprocess.Popen) -> None:
     try:
         os.killpg(proc.pid, signal.SIGKILL)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, _hil_command, kill_group, skip_or_fail
+from conftest import ROOT, _hil_command, kill_group, skip_or_fail, wait_for_syncs
 from conftest import run_diagnostics as _diag
 
 from hil.config import load_config
@@ -257,13 +257,7 @@ def _run_and_kill(stack_runner, tmp_path: Path, name: str, victims: list[tuple[s
         try:
             deadline = time.monotonic() + 120
             for victim, syncs in victims:
-                while True:
-                    assert proc.poll() is None, f"hil run ended early ({proc.returncode})\n{_diag(out)}"
-                    assert time.monotonic() < deadline, "the run did not start"
-                    ctrl_log = out / "ctrl.log"
-                    if ctrl_log.exists() and ctrl_log.read_text().count(" 020#") >= syncs:
-                        break
-                    time.sleep(0.02)
+                wait_for_syncs(proc, out, syncs, deadline, poll_s=0.02)
                 if victim == "launcher":
                     os.killpg(proc.pid, signal.SIGINT)
                 else:

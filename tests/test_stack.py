@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import run_diagnostics as _diag
+from conftest import wait_for_syncs
 
 from hil.bus.codec import Codec
 from hil.bus.log import read_log
@@ -315,14 +316,7 @@ def signal_joint_mid_run(stack_runner, tmp_path: Path, name: str, over: dict, jo
         proc = stack_runner.popen(stack_runner.args(config, out, mode="realtime"), stdout=log,
                                   stderr=subprocess.STDOUT)
         try:
-            deadline = time.monotonic() + 120
-            while True:  # until the run is under way: SYNC frames in the (line-buffered) bus log
-                assert proc.poll() is None, f"hil run ended early ({proc.returncode})\n{_diag(out)}"
-                assert time.monotonic() < deadline, "the run did not start"
-                ctrl_log = out / "ctrl.log"
-                if ctrl_log.exists() and ctrl_log.read_text().count(" 020#") >= 20:
-                    break
-                time.sleep(0.1)
+            wait_for_syncs(proc, out, 20, time.monotonic() + 120)  # until the run is under way
             procs = shell_processes(out)
             roles = {args[1]: pid for pid, args in procs.items()}
             assert set(roles) == {*NODES, "bus_tap"}

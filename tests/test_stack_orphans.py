@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import kill_group, run_diagnostics
+from conftest import kill_group, run_diagnostics, wait_for_syncs
 from test_stack import NODES, STEP, decoded, of, shell_processes
 
 from hil.bus.log import read_log
@@ -28,14 +28,7 @@ def test_a_sigkilled_launcher_leaves_no_orphan(stack_runner, tmp_path: Path, mod
     with open(tmp_path / f"{mode}.stdout.txt", "w") as log:
         proc = stack_runner.popen(stack_runner.args(config, out, mode=mode), stdout=log, stderr=subprocess.STDOUT)
         try:
-            t_give_up = time.monotonic() + 120
-            while True:  # until the run is under way: SYNC frames in the (line-buffered) bus log
-                assert proc.poll() is None, f"hil run ended early ({proc.returncode})\n{run_diagnostics(out)}"
-                assert time.monotonic() < t_give_up, "the run did not start"
-                ctrl_log = out / "ctrl.log"
-                if ctrl_log.exists() and ctrl_log.read_text().count(" 020#") >= 20:
-                    break
-                time.sleep(0.1)
+            wait_for_syncs(proc, out, 20, time.monotonic() + 120)  # until the run is under way
             children = shell_processes(out)
             assert {args[1] for args in children.values()} == {*NODES, "bus_tap"}
             proc.send_signal(signal.SIGKILL)  # the launcher alone
