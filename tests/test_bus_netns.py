@@ -54,6 +54,20 @@ def test_root_is_isolated(private_netns: bool) -> None:
 
 
 @root_only
+def test_ephemeral_ports_are_above_every_fixed_bus_port(private_netns: bool) -> None:
+    # A transmit socket's ephemeral port must never be a port a bus's receiver binds.
+    from hil.config import load_config
+
+    lo, hi = map(int, open("/proc/sys/net/ipv4/ip_local_port_range").read().split())
+    assert (lo, hi) == netns.EPHEMERAL_PORTS
+    cfg = load_config()
+    assert max(cfg.bus.ctrl.port, cfg.bus.wiring.port) < lo
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        assert lo <= s.getsockname()[1] <= hi
+
+
+@root_only
 def test_only_interface_is_lo_and_it_is_up(private_netns: bool) -> None:
     assert [name for _, name in socket.if_nameindex()] == ["lo"]
     with open("/proc/net/dev") as f:
@@ -184,6 +198,9 @@ def test_script(tmp_path: Path) -> None:
     assert len(done.stderr.splitlines()) == 1 and done.stderr.startswith("netns: ")
     if os.geteuid() == 0 and "private" in done.stderr:
         assert done.stdout.strip() == "['lo'] 1"
+        ports = subprocess.run([str(ROOT / "scripts" / "netns"), "cat", "/proc/sys/net/ipv4/ip_local_port_range"],
+                               capture_output=True, text=True, env=env, timeout=30, check=True)
+        assert tuple(map(int, ports.stdout.split())) == netns.EPHEMERAL_PORTS
     else:
         assert "running directly" in done.stderr
 

@@ -102,9 +102,26 @@ def raise_memberships() -> None:
         log.debug("%s not raised: %s", _MEMBERSHIPS, exc)
 
 
+# Ephemeral ports in the private namespace: above every fixed bus port (the defaults 43110/43111, the
+# tests' and the experiments' port blocks), so that a bus's transmit socket, bound to an ephemeral port,
+# never takes the port another bus's receiver is about to bind (EADDRINUSE, seen once in a full suite).
+EPHEMERAL_PORTS = (61000, 65000)
+_PORT_RANGE = "/proc/sys/net/ipv4/ip_local_port_range"
+
+
+def raise_ephemeral_ports() -> None:
+    """Best effort, like raise_memberships: only the namespace's root may."""
+    try:
+        with open(_PORT_RANGE, "w") as fh:
+            fh.write(f"{EPHEMERAL_PORTS[0]} {EPHEMERAL_PORTS[1]}")
+    except OSError as exc:
+        log.debug("%s not set: %s", _PORT_RANGE, exc)
+
+
 def setup_loopback() -> None:
     """Bring lo up and route multicast to it in the current namespace (iproute2 if present, else ioctls)."""
     raise_memberships()
+    raise_ephemeral_ports()
     ip = shutil.which("ip")
     if ip is None:
         _lo_up_ioctl()
