@@ -241,6 +241,10 @@ class TimingSection(_Strict):
     # instead of halting and a wake-up does not start cold, as cyclictest does by default. "auto"
     # (and true): where it is permitted (root); the summary says whether it was held; false: never.
     idle_poll: bool | Literal["auto"] = "auto"
+    # Each process on its own CPU of the process table's layout (`hil.stack.processes`, `cpu_lane`), so that it
+    # wakes where its caches still hold it. "auto": wherever SCHED_FIFO was granted and there are two CPUs or more
+    # (under SCHED_OTHER a pinned process could not escape other load); true: also under SCHED_OTHER; false: never.
+    pin_cpus: bool | Literal["auto"] = "auto"
 
 
 BUS_DEFAULTS: dict[str, dict[str, object]] = {

@@ -198,13 +198,15 @@ def pct(values: list[float] | list[int]) -> dict[str, float | None]:
 class Cyclictest:
     """cyclictest beside a run: started just before it, stopped (SIGINT) once it is over."""
 
-    def __init__(self, exe: str, period_s: float, fifo_prio: int | None, out: Path) -> None:
+    def __init__(self, exe: str, period_s: float, fifo_prio: int | None, out: Path, cpu: int | None = None) -> None:
         self.period_s = period_s
         self.out = out
         self.cmd = [exe, "-q", "-m", "-v", "-u", "--default-system", "-t", "1", "-i", str(round(period_s * 1e6)),
                     "-D", f"{CYCLICTEST_MAX_S:g}"]
         if fifo_prio:
             self.cmd += ["-p", str(fifo_prio)]  # SCHED_FIFO at this priority; without -p, SCHED_OTHER
+        if cpu is not None:
+            self.cmd += ["-a", str(cpu)]  # on the supervisor's CPU, as pinned
         self.lines: list[tuple[float, str]] = []
         self.proc: subprocess.Popen | None = None
         self.thread: threading.Thread | None = None
@@ -550,7 +552,7 @@ def realtime_figures(run: StackRun | None, cyc: CyclicResult | None, cyc_note: s
             win, where = cyc.window(None, None), "launch to exit (too few in the run phase)"
         c = pct(win)
         cyc_p99 = c["p99"]
-        prio = f"FIFO {cyc_policy['priority']}" if cyc_policy and cyc_policy.get("priority") else "SCHED_OTHER"
+        prio = _sched_text(cyc_policy) if cyc_policy and cyc_policy.get("priority") else "SCHED_OTHER"
         cyc_text = (f"{_us(cyc_p99)} us (p50 {_us(c['p50'])}, max {_us(c['max'])}; {len(win)} wake-ups {where}, "
                     f"{prio})")
     else:
@@ -582,6 +584,8 @@ def realtime_figures(run: StackRun | None, cyc: CyclicResult | None, cyc_note: s
 
 def _same_sched(node_sched: dict, cyc_policy: dict) -> bool:
     if node_sched.get("policy") != cyc_policy.get("policy"):
+        return False
+    if node_sched.get("cpu") != cyc_policy.get("cpu"):
         return False
     return node_sched.get("policy") != "SCHED_FIFO" or node_sched.get("priority") == cyc_policy.get("priority")
 
@@ -723,9 +727,10 @@ def node_figures(run: StackRun | None) -> dict[str, dict]:
 def _sched_text(s: dict | None) -> str:
     if not s:
         return "-"
+    cpu = f" cpu{s['cpu']}" if s.get("cpu") is not None else ""
     if s.get("policy") == "SCHED_FIFO":
-        return f"FIFO {s.get('priority')}"
-    txt = f"OTHER nice {s.get('nice', 0)}"
+        return f"FIFO {s.get('priority')}{cpu}"
+    txt = f"OTHER nice {s.get('nice', 0)}{cpu}"
     return txt + (" (FIFO refused)" if s.get("fifo_refused") else "")
 
 
@@ -823,12 +828,15 @@ def find_cyclictest() -> tuple[str | None, str]:
 def cyclictest_policy(cfg) -> dict:
     """The scheduling the supervisor will get in realtime, for cyclictest to run at the same."""
     from hil.stack.processes import by_name
-    from hil.stack.sched import wants_fifo
+    from hil.stack.sched import lane_cpu, wants_fifo
 
     sup = by_name("supervisor")
-    if wants_fifo(cfg.with_overrides(run={"mode": "realtime"}), sup) and _can_fifo():
-        return {"policy": "SCHED_FIFO", "priority": sup.priority}
-    return {"policy": "SCHED_OTHER", "nice": 0}
+    rt = cfg.with_overrides(run={"mode": "realtime"})
+    fifo = wants_fifo(rt, sup) and _can_fifo()
+    got: dict = {"policy": "SCHED_FIFO", "priority": sup.priority} if fifo else {"policy": "SCHED_OTHER", "nice": 0}
+    pin = rt.timing.pin_cpus
+    cpu = lane_cpu(sup.cpu_lane) if pin is True or (pin == "auto" and fifo) else None
+    return got if cpu is None else {**got, "cpu": cpu}
 
 
 def _can_fifo() -> bool:
@@ -957,7 +965,8 @@ def main(json_path: str | Path | None = None, load: bool = False, console: Conso
               f"config {config}); {cfg.run.scheme} on {cfg.run.trajectory}, period {cfg.run.period_s * 1e3:g} ms")
 
     con.print("realtime run, cyclictest beside it ...")
-    cyc_run = Cyclictest(exe, cfg.run.period_s, policy.get("priority"), root / "cyclictest.txt") if exe else None
+    cyc_run = Cyclictest(exe, cfg.run.period_s, policy.get("priority"), root / "cyclictest.txt",
+                         policy.get("cpu")) if exe else None
     try:
         rt = run_hil(config, root / "realtime", "realtime", beside=cyc_run)
     finally:

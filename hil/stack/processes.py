@@ -10,6 +10,14 @@ joint states in one wake-up, and the plant reads all six DAC codes in one
 (measured-here.md: 2 context switches a cycle instead of 5). The bus tap, like a CAN
 analyser on the bus, is a separate process at the lowest priority, off the 2 ms path.
 
+Each row also names its CPU lane. Pinned, a process wakes on the CPU whose caches still
+hold it from its last cycle instead of wherever the scheduler finds room: on this 2-vCPU
+VM that cut the stack's CPU per cycle by about a tenth and the torque latency by 20-50 us
+(docs/realtime.md). The joint controllers alternate between the two lanes so that both
+CPUs serve the cycle's two bursts (SYNC, then TORQUE_CMD) in parallel; the supervisor,
+whose SYNC starts the burst, shares its lane with the plant, which runs last, and the
+coprocessor shares the other with the tap, which polls.
+
 The launcher forks every row from one process that has imported hil and loaded the
 compiled kernels (a fork server), so nine interpreters do not import numpy, numba,
 pydantic and cantools nine times over. `hil node ROLE` starts a row on its own
@@ -33,6 +41,9 @@ class Process:
     priority: int  # SCHED_FIFO priority in realtime (higher preempts); 0: never FIFO
     nice: int = 0  # under SCHED_OTHER
     kind: Literal["node", "tap", "monitor"] = "node"
+    # The CPU it runs on (`timing.pin_cpus`): lane i is the i-th CPU the stack may use, modulo their number.
+    # None: not pinned.
+    cpu_lane: int | None = None
 
     def command(self, config: Path, out: Path) -> list[str]:
         return [sys.executable, "-m", "hil.stack.shell", self.name, "--config", str(config), "--out", str(out)]
@@ -42,15 +53,15 @@ PROCESSES: tuple[Process, ...] = (
     # First, so that it logs the stack's first frame. FIFO 1 in realtime: below every node, above
     # anything else on the machine, so that no other load can starve it into losing frames; it
     # polls every 5 ms rather than being woken by each frame (see hil.stack.tap).
-    Process("bus_tap", "CAN analyser: candump logs and per-cycle bus load", 1, nice=10, kind="tap"),
+    Process("bus_tap", "CAN analyser: candump logs and per-cycle bus load", 1, nice=10, kind="tap", cpu_lane=0),
     # The Rerun monitor (hil.stack.monitor): like the tap, below every node and polling every 20 ms;
     # started only when the run records (`--rerun` not off).
     Process("monitor", "CAN analyser's trace window: the run, live, in Rerun", 1, nice=19, kind="monitor"),
-    Process("plant", "the arm's physics behind the DAC/encoder wiring", 40),
-    *(Process(f"joint_{j}", f"TMS-320 joint controller {j}", 60 - j) for j in range(1, 7)),
-    Process("dynamics", "Marinc Newton-Euler coprocessor", 50),
+    Process("plant", "the arm's physics behind the DAC/encoder wiring", 40, cpu_lane=1),
+    *(Process(f"joint_{j}", f"TMS-320 joint controller {j}", 60 - j, cpu_lane=(j - 1) % 2) for j in range(1, 7)),
+    Process("dynamics", "Marinc Newton-Euler coprocessor", 50, cpu_lane=0),
     # Last: it starts the run once every other node's heartbeat says READY.
-    Process("supervisor", "M68000 supervisor", 80),
+    Process("supervisor", "M68000 supervisor", 80, cpu_lane=1),
 )
 NODES: tuple[Process, ...] = tuple(p for p in PROCESSES if p.kind == "node")
 

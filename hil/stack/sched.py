@@ -37,8 +37,35 @@ def apply_scheduling(cfg: RunConfig, proc: Process) -> dict:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(proc.priority))
     except (OSError, AttributeError) as exc:
         got["fifo_refused"] = str(exc)
+        return pin_cpu(cfg, proc, got, fifo=False)
+    return pin_cpu(cfg, proc, {"policy": "SCHED_FIFO", "priority": proc.priority}, fifo=True)
+
+
+def lane_cpu(lane: int | None) -> int | None:
+    """The CPU of a process-table lane among the CPUs this process may use, or None (no lane, or one CPU)."""
+    try:
+        cpus = sorted(os.sched_getaffinity(0))
+    except (OSError, AttributeError):
+        return None
+    if lane is None or len(cpus) < 2:
+        return None
+    return cpus[lane % len(cpus)]
+
+
+def pin_cpu(cfg: RunConfig, proc: Process, got: dict, fifo: bool) -> dict:
+    """Pin this process to its lane's CPU (`timing.pin_cpus`); `got` says where, or why not."""
+    pin = cfg.timing.pin_cpus
+    if pin is False or (pin == "auto" and not fifo):
         return got
-    return {"policy": "SCHED_FIFO", "priority": proc.priority}
+    cpu = lane_cpu(proc.cpu_lane)
+    if cpu is None:
+        return got
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as exc:
+        got["pin_refused"] = str(exc)
+        return got
+    return {**got, "cpu": cpu}
 
 
 DMA_LATENCY = "/dev/cpu_dma_latency"
