@@ -30,6 +30,8 @@ import cantools
 from cantools.database.can import Message as DbcMessage
 from cantools.database.can import Signal
 
+from hil.bus import compiled
+
 DEFAULT_DBC: Path = Path(__file__).resolve().parents[2] / "configs" / "hil.dbc"
 
 _INT_CODES = {
@@ -174,6 +176,9 @@ class Codec:
         self._by_name: dict[str, _Frame] = {}
         self._by_id: dict[int, _Frame] = {}
         self._by_cls: dict[type, _Frame] = {}
+        # The 2 ms path's pack and decode functions, generated from the DBC (hil.bus.compiled).
+        self._packers: dict[type, compiled.Packer] = {}
+        self._decoders: dict[int, compiled.Decoder] = {}
         for msg in db.messages:
             if msg.is_extended_frame:
                 raise FrameError(f"{msg.name}: extended ids are not used by the stack")
@@ -206,6 +211,7 @@ class Codec:
             self._by_name[msg.name] = frame
             self._by_id[msg.frame_id] = frame
             self._by_cls[cls] = frame
+            self._compile(frame, sigs)
 
     # -- lookups -----------------------------------------------------------------------------------------
 
@@ -309,19 +315,50 @@ class Codec:
         """The named-tuple class of a frame, with class attributes NAME, ID and BUS."""
         return self._frame(name).cls
 
+    def _compile(self, frame: _Frame, sigs: list[Signal]) -> None:
+        cls, name = frame.cls, frame.info.name
+        if frame.packer is None:
+            self._packers[cls], self._decoders[frame.info.frame_id] = self._pack_generic, compiled.never
+            return
+        self._packers[cls] = compiled.compile_pack(
+            name, frame.fields, frame.packer, frame.crc, frame.info.length, tuple(_natural(s) for s in sigs),
+            self._pack_generic)
+        self._decoders[frame.info.frame_id] = compiled.compile_decode(
+            name, cls, frame.packer, frame.crc, frame.info.length, frame.decode_idx)
+
     def pack(self, f: tuple) -> bytes:
         """The payload of a frame built from `frame(name)`; FrameError on a value off the DBC."""
         try:
-            frame = self._by_cls[type(f)]
+            packer = self._packers[type(f)]
         except KeyError:
             raise FrameError(f"not a frame of this DBC: {f!r}") from None
+        return packer(f)
+
+    def packer(self, cls: type) -> compiled.Packer:
+        """`pack` for the frames of one class, looked up once (the shell's send path)."""
+        try:
+            return self._packers[cls]
+        except KeyError:
+            raise FrameError(f"not a frame class of this DBC: {cls!r}") from None
+
+    def fast_decoder(self, frame_id: int) -> compiled.Decoder:
+        """The frame of one id from its payload in the common case, None otherwise: then `unpack`
+        decodes it or raises the FrameError that says what is wrong (the shell's receive path)."""
+        return self._decoders[frame_id]
+
+    def _pack_generic(self, f: tuple) -> bytes:
+        """`pack` by the frame's field table: every conversion and range check, and the error that names
+        the signal. The compiled packers come here for anything off their common case."""
+        frame = self._by_cls[type(f)]
         vals: tuple | list = f
+        if frame.crc is not None and f[-1] != 0:
+            vals = [*f[:-1], 0]  # the checksum is computed, whatever the frame holds there
         if frame.int_idx:
             for i in frame.int_idx:
-                if type(f[i]) is not int:
+                if type(vals[i]) is not int:
                     if vals is f:
                         vals = list(f)
-                    vals[i] = _as_int(frame.info.name, frame.fields[i].name, f[i])
+                    vals[i] = _as_int(frame.info.name, frame.fields[i].name, vals[i])
         for i, lo, hi in frame.range_idx:
             v = vals[i]
             if not lo <= v <= hi:  # NaN fails this too

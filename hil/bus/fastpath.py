@@ -106,6 +106,30 @@ class Port:
             batch.extend(got)
         return batch.popleft()
 
+    def read_all(self, most: int | None = None) -> list[tuple[bytes, float, int]]:
+        """Everything queued (at most `most`), as `recv_raw` gives it one at a time, in one list."""
+        if self._one is None or self._batch:
+            out = []
+            while (most is None or len(out) < most) and (d := self.recv_raw()) is not None:
+                out.append(d)
+            return out
+        sock, own, out = self._one, self._own, []
+        append = out.append
+        while most is None or len(out) < most:
+            try:
+                raw, anc, flags, addr = sock.recvmsg(udp.CANFD_MTU, _ANCILLARY, _DONTWAIT)
+            except BlockingIOError:
+                break
+            if addr == own or len(raw) < 8:
+                self.dropped += 1
+                continue
+            if anc and anc[0][1] == _SO_TIMESTAMPNS:
+                sec, nsec = _TIMESPEC.unpack(anc[0][2])
+                append((raw, sec + nsec * 1e-9, flags))
+            else:
+                append((raw, _stamp(anc), flags))
+        return out
+
     def _read(self, sock: socket.socket) -> tuple[bytes, float, int] | None:
         while True:
             try:

@@ -83,12 +83,20 @@ class BusLoad:
         self.add_frame(len(msg.data), msg.is_fd, msg.bitrate_switch)
 
     def add_frame(self, n_bytes: int, fd: bool, brs: bool) -> None:
+        self._busy += self.frame_time(n_bytes, fd, brs)
+
+    def frame_time(self, n_bytes: int, fd: bool, brs: bool) -> float:
+        """A frame's worst-case time on this bus (s)."""
         key = (n_bytes, fd, brs)
         t = self._time_cache.get(key)
         if t is None:
             rate = self.data_bitrate if fd and brs else self.bitrate
             t = self._time_cache[key] = frame_time_s(n_bytes, fd, self.bitrate, rate)
-        self._busy += t
+        return t
+
+    def add_time(self, seconds: float) -> None:
+        """Bus time added to the open cycle (a caller that sums its frames' `frame_time` itself)."""
+        self._busy += seconds
 
     def reset_cycle(self) -> None:
         """Forget what was added since the last end_cycle (frames outside any cycle)."""

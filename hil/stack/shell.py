@@ -36,12 +36,13 @@ import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
 
 from hil.bus import fastpath, frame_faults
-from hil.bus.codec import Codec, FrameError, crc_ok, default_codec
+from hil.bus.codec import Codec, FrameError, default_codec
 from hil.bus.open import open_bus
 from hil.bus.udp_loopback import ACCEPT_NONE, accept_ids
 from hil.config import RunConfig
@@ -58,12 +59,10 @@ ALL_BUSES = frozenset({"RUN_CONTROL"})
 MAX_WAIT_S = 0.5  # the longest the loop sleeps without looking at its timers
 Reader = Callable[[], fastpath.Received]
 Writer = Callable[[int, bytes, bool, bool], None]
-# How a received id is handled: its handler, and the DBC's decoder for it (class, struct's unpack or None
-# for a layout that needs cantools, payload length, range checks, E2E CRC or None), looked up once per id at open.
-Route = tuple[Handler, type, Callable[[bytes], tuple] | None, int, tuple[tuple[int, float, float], ...],
-              tuple[int, int] | None]
+# How a received id is handled: its handler, and the DBC's compiled decoder for it (hil.bus.compiled: the
+# frame, or None when the codec's generic path must decide), looked up once per id at open.
+Route = tuple[Handler, Callable[[bytes], Any]]
 WAKE_RING = 1 << 16
-_new_tuple = tuple.__new__  # a frame from its unpacked values, as namedtuple's _make does
 
 
 def buses_of(role: str) -> tuple[str, ...]:
@@ -99,7 +98,8 @@ class Shell:
         self.mailbox_buses: list[can.BusABC] = []
         self.writers: dict[str, Writer] = {}
         self.ports: dict[str, fastpath.Port] = {}
-        self.tx: dict[type, tuple[int, bool, bool, list[Writer]]] = {}  # frame class -> how it is sent
+        # frame class -> how it is sent: its compiled packer, id, FD flags and the buses' writers
+        self.tx: dict[type, tuple[Callable[[tuple], bytes], int, bool, bool, list[Writer]]] = {}
         self.bad_frames = 0
         self.ignored = 0
         self.unsendable = 0
@@ -156,10 +156,7 @@ class Shell:
                 self.mailboxes.append((self._io(f"{b}-mailbox", mbus)[0], box))
 
     def _route_in(self, name: str) -> Route:
-        can_id = self.codec.frame_id(name)
-        cls, packer, length, checks = self.codec.decoder(can_id)
-        return (self.node.handlers[name], cls, None if packer is None else packer.unpack, length, checks,
-                self.codec.crc_of(can_id))
+        return self.node.handlers[name], self.codec.fast_decoder(self.codec.frame_id(name))
 
     def _io(self, name: str, bus: can.BusABC) -> tuple[Reader, Writer]:
         """How the loop reads and writes one bus: its socket directly where it carries SocketCAN's
@@ -187,18 +184,19 @@ class Shell:
             except Exception:
                 pass
 
-    def _route(self, cls: type) -> tuple[int, bool, bool, list[Writer]]:
+    def _route(self, cls: type) -> tuple[Callable[[tuple], bytes], int, bool, bool, list[Writer]]:
         info = self.codec.info(cls.NAME)
         writers = list(self.writers.values()) if cls.NAME in ALL_BUSES else (
             [self.writers[info.bus]] if info.bus in self.writers else [])
-        r = self.tx[cls] = (info.frame_id, info.is_fd, info.bitrate_switch, writers)
+        r = self.tx[cls] = (self.codec.packer(cls), info.frame_id, info.is_fd, info.bitrate_switch, writers)
         return r
 
     def send(self, frames: list[Frame]) -> None:
-        codec, tx, faults = self.codec, self.tx, self.faults
+        tx, faults = self.tx, self.faults
         for f in frames:
+            pack, can_id, fd, brs, writers = tx.get(type(f)) or self._route(type(f))
             try:
-                data = codec.pack(f)
+                data = pack(f)
             except FrameError as exc:
                 # A value outside its DBC range (an arm gone unstable) is not sent, as a
                 # real node's range check would refuse it; it is counted and reported once.
@@ -206,7 +204,6 @@ class Shell:
                 if self.unsendable == 1:
                     print(f"hil node {self.role}: not sent: {exc}", file=sys.stderr)
                 continue
-            can_id, fd, brs, writers = tx.get(type(f)) or self._route(type(f))
             if faults is not None and can_id in faults.ids:
                 faults.send(f, can_id, data, fd, brs, writers, self.realtime, time.monotonic())
                 continue
@@ -220,17 +217,12 @@ class Shell:
         if r is None:
             self.ignored += 1  # single filtering mode: every node sees every frame
             return
-        handler, cls, unpack, length, checks, crc = r
+        handler, decode = r
         try:
-            # The DBC's decoding, as Codec.unpack does it, without its lookups: the common case inline.
-            if unpack is None or len(data) != length or (crc is not None and not crc_ok(data, crc)):
+            # The DBC's decoding compiled for this id; off its common case, the codec's generic path.
+            f = decode(data)
+            if f is None:
                 f = self.codec.unpack(can_id, data)  # raises FrameError saying what is wrong
-            else:
-                vals = unpack(data)
-                for i, lo, hi in checks:
-                    if not lo <= vals[i] <= hi:
-                        self.codec.unpack(can_id, data)  # raises FrameError naming the signal
-                f = _new_tuple(cls, vals)
         except FrameError:
             # A range check or the E2E CRC failed: the node treats the frame as missing.
             self.bad_frames += 1

@@ -16,14 +16,17 @@ instead of 9 through `Bus.recv`, which peeks every socket for every frame.
 
 from __future__ import annotations
 
+import gc
 import json
 import resource
 import signal
 import socket
 import struct
 import time
+from collections.abc import Callable
 from pathlib import Path
 
+import can
 import numpy as np
 
 from hil.bus import fastpath, frame_faults
@@ -79,6 +82,8 @@ class BusTap:
         self.stopped = dict.fromkeys(BUSES, False)
         self.faults = _lockstep_frame_faults(cfg, codec)
         self.frames = dict.fromkeys(BUSES, 0)
+        # A plain data frame's bus time by its shape (datagram size, length, flags): a handful of shapes.
+        self._times: dict[str, dict[tuple[int, int, int], float]] = {b: {} for b in BUSES}
         self.opened = dict.fromkeys(BUSES, False)
         self.cpu_at_start: float | None = None
         self.cpu_at_stop: float | None = None
@@ -92,6 +97,9 @@ class BusTap:
 
         signal.signal(signal.SIGTERM, stop)
         self.started = started
+        # What the imports left is never garbage: frozen, a collection looks only at the tap's own objects.
+        gc.collect()
+        gc.freeze()
         try:
             while not self.stopping:
                 # Polled, not woken: a tap waiting in select would be woken by every frame, and
@@ -110,67 +118,51 @@ class BusTap:
 
     def _drain(self, b: str, most: int | None = None) -> int:
         """Log what bus b has queued, at most `most` frames; how many were logged."""
-        port, writer, load = self.ports[b], self.writers[b], self.load[b]
-        codec, marker, run_control = self.codec, self.marker[b], self.run_control_id
-        write, label, add = writer.file.write, self.labels[b], load.add_frame
+        port = self.ports[b]
+        if port is None:
+            return self._drain_bus(b, most)
+        got = port.read_all(most)
+        if not got:
+            return 0
+        writer, load, label = self.writers[b], self.load[b], self.labels[b]
+        codec, marker, run_control, after_stop = self.codec, self.marker[b], self.run_control_id, self.after_stop
         absent = self._absent if self.faults is not None else None
+        times = self._times[b]
+        lines: list[str] = []
+        line = lines.append
+        busy = 0.0  # this cycle's bus time so far, handed to `load` where a cycle closes
         n = 0
-        while most is None or n < most:
-            if port is None:
-                msg = self.buses[b].recv(0.0)
-                if msg is None:
-                    break
-                fid, data, fd, brs = msg.arbitration_id, msg.data, msg.is_fd, msg.bitrate_switch
-                if absent is not None and absent(fid, data):
-                    n += 1
-                    continue  # lockstep: a lost frame's null message is no frame on the bus
-                writer(msg)
-            else:
-                got = port.recv_raw()
-                if got is None:
-                    break
-                raw, ts, rx_flags = got
-                fid, length, flags = _HEADER.unpack_from(raw)
-                size = len(raw)
-                fd = size == udp.CANFD_MTU
-                if fd:
-                    plain = length in udp._FD_LENGTHS and not flags & udp._CANFD_ESI
-                else:
-                    plain = size == udp.CAN_MTU and length <= 8
-                if fid & _PLAIN_FLAGS or not plain:
-                    # Not a plain data frame: python-can's own unpacking and writer, exactly.
-                    try:
-                        msg = udp.unpack_frame(raw, ts, label)
-                    except ValueError:
-                        continue
-                    msg.is_rx = not rx_flags & _FROM_HERE
-                    writer(msg)
-                    fid, data, fd, brs = msg.arbitration_id, msg.data, msg.is_fd, msg.bitrate_switch
-                    if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
-                        n += 1
-                        self.frames[b] += 1
-                        add(len(data), fd, brs)
-                        continue
-                else:
-                    data = raw[8 : 8 + length]
-                    if absent is not None and absent(fid, data):
-                        n += 1
-                        continue  # lockstep: a lost frame's null message is no frame on the bus
-                    brs = fd and bool(flags & udp._CANFD_BRS)
-                    # CanutilsLogWriter's line: a time earlier than its first frame's is written as that.
-                    first = writer.last_timestamp
-                    if first is None:
-                        first = writer.last_timestamp = ts or 0.0
-                    if ts < first:
-                        ts = first
-                    # Received, or (SocketCAN) sent from this host: python-can's is_rx, candump's R/T.
-                    eol = " T\n" if rx_flags & _FROM_HERE else " R\n"
-                    if fd:
-                        write(f"({ts:f}) {label} {fid:03X}##{1 if brs else 0}{data.hex().upper()}{eol}")
-                    else:
-                        write(f"({ts:f}) {label} {fid:03X}#{data.hex().upper()}{eol}")
+        for raw, ts, rx_flags in got:
             n += 1
-            self.frames[b] += 1
+            fid, length, flags = _HEADER.unpack_from(raw)
+            shape = (len(raw), length, flags)
+            t = times.get(shape)
+            if t is None or fid & _PLAIN_FLAGS:
+                # Not a plain data frame, or a shape not seen yet: the general path (python-can's writer for
+                # anything that is not a plain data frame, exactly).
+                if lines:
+                    writer.file.write("".join(lines))
+                    lines.clear()
+                t = self._frame_time(b, raw, ts, rx_flags, label, writer, absent)
+                if t is None:
+                    continue  # logged (or lost by a lockstep fault) and counted in full; no cycle bookkeeping
+                data = raw[8 : 8 + length]
+            else:
+                data = raw[8 : 8 + length]
+                if absent is not None and absent(fid, data):
+                    continue  # lockstep: a lost frame's null message is no frame on the bus
+                # CanutilsLogWriter's line: a time earlier than its first frame's is written as that.
+                first = writer.last_timestamp
+                if first is None:
+                    first = writer.last_timestamp = ts or 0.0
+                if ts < first:
+                    ts = first
+                # Received, or (SocketCAN) sent from this host: python-can's is_rx, candump's R/T.
+                eol = " T\n" if rx_flags & _FROM_HERE else " R\n"
+                if len(raw) == udp.CANFD_MTU:
+                    line(f"({ts:f}) {label} {fid:03X}##{flags & udp._CANFD_BRS}{data.hex().upper()}{eol}")
+                else:
+                    line(f"({ts:f}) {label} {fid:03X}#{data.hex().upper()}{eol}")
             if fid == run_control:
                 cmd = codec.unpack(fid, data).command
                 if cmd == COMMANDS["STOP"]:
@@ -181,17 +173,106 @@ class BusTap:
                     self.cpu_at_start = _cpu()
                     if self.started is not None:
                         self.started.set()  # type: ignore[attr-defined]
-            if self.stopped[b] and fid in self.after_stop:
+            if fid in after_stop and self.stopped[b]:
                 continue
             # The plant republishes its cycle-0 encoders while it waits: that is no cycle. The
             # frame's own cycle number decides, whatever order the tap reads its sockets in.
             if fid == marker and (b == "ctrl" or codec.unpack(fid, data).cycle > 0):
+                load.add_time(busy)
+                busy = 0.0
                 if self.opened[b]:
                     load.end_cycle()
                 else:
                     load.reset_cycle()  # boot traffic before the first cycle
                     self.opened[b] = True
-            add(len(data), fd, brs)
+            busy += t
+        load.add_time(busy)
+        if lines:
+            writer.file.write("".join(lines))
+        self.frames[b] += n
+        return n
+
+    def _frame_time(self, b: str, raw: bytes, ts: float, rx_flags: int, label: str, writer: can.Listener,
+                    absent: Callable | None) -> float | None:
+        """One frame the batch loop does not take: logged by python-can's writer if it is not a plain data
+        frame, else written as the batch loop writes it; its bus time, remembered by shape for a plain data
+        frame, or None for a frame outside the cycle bookkeeping (error, remote, extended; a lost one)."""
+        fid, length, flags = _HEADER.unpack_from(raw)
+        size = len(raw)
+        fd = size == udp.CANFD_MTU
+        plain = (length in udp._FD_LENGTHS and not flags & udp._CANFD_ESI) if fd else (size == udp.CAN_MTU
+                                                                                          and length <= 8)
+        load = self.load[b]
+        if fid & _PLAIN_FLAGS or not plain:
+            try:
+                msg = udp.unpack_frame(raw, ts, label)
+            except ValueError:
+                self.frames[b] -= 1  # not a frame: not counted
+                return None
+            msg.is_rx = not rx_flags & _FROM_HERE
+            if absent is not None and not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame) \
+                    and absent(msg.arbitration_id, msg.data):
+                return None
+            writer(msg)
+            t = load.frame_time(len(msg.data), msg.is_fd, msg.bitrate_switch)
+            if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+                load.add_time(t)  # on the wire in this cycle, but no cycle marker and no run command
+                return None
+            return t
+        data = raw[8 : 8 + length]
+        if absent is not None and absent(fid, data):
+            return None
+        brs = fd and bool(flags & udp._CANFD_BRS)
+        first = writer.last_timestamp
+        if first is None:
+            first = writer.last_timestamp = ts or 0.0
+        eol = " T\n" if rx_flags & _FROM_HERE else " R\n"
+        ts = max(ts, first)
+        if fd:
+            writer.file.write(f"({ts:f}) {label} {fid:03X}##{1 if brs else 0}{data.hex().upper()}{eol}")
+        else:
+            writer.file.write(f"({ts:f}) {label} {fid:03X}#{data.hex().upper()}{eol}")
+        t = self._times[b][(size, length, flags)] = load.frame_time(length, fd, brs)
+        return t
+
+    def _drain_bus(self, b: str, most: int | None) -> int:
+        """The same on an interface without the fast path, through python-can's recv and writer."""
+        bus, writer, load = self.buses[b], self.writers[b], self.load[b]
+        absent = self._absent if self.faults is not None else None
+        n = 0
+        while most is None or n < most:
+            msg = bus.recv(0.0)
+            if msg is None:
+                break
+            n += 1
+            fid, data = msg.arbitration_id, msg.data
+            if absent is not None and absent(fid, data):
+                continue  # lockstep: a lost frame's null message is no frame on the bus
+            writer(msg)
+            self.frames[b] += 1
+            t = load.frame_time(len(data), msg.is_fd, msg.bitrate_switch)
+            if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame:
+                load.add_time(t)
+                continue
+            if fid == self.run_control_id:
+                cmd = self.codec.unpack(fid, data).command
+                if cmd == COMMANDS["STOP"]:
+                    self.stopped[b] = True
+                    if b == "ctrl":
+                        self.cpu_at_stop = _cpu()
+                elif cmd == COMMANDS["START"] and b == "ctrl":
+                    self.cpu_at_start = _cpu()
+                    if self.started is not None:
+                        self.started.set()  # type: ignore[attr-defined]
+            if self.stopped[b] and fid in self.after_stop:
+                continue
+            if fid == self.marker[b] and (b == "ctrl" or self.codec.unpack(fid, data).cycle > 0):
+                if self.opened[b]:
+                    load.end_cycle()
+                else:
+                    load.reset_cycle()
+                    self.opened[b] = True
+            load.add_time(t)
         return n
 
     def _absent(self, fid: int, data: bytes | bytearray) -> bool:
