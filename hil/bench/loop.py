@@ -705,6 +705,7 @@ def node_figures(run: StackRun | None) -> dict[str, dict]:
             **({"recorded_lateness_us": _p2(n.get("lateness_us"))} if joint else {}),
             "cpu_run_s": n.get("cpu_run_s"),
             "cpu_per_cycle_us": per_cycle(n.get("cpu_run_s")),
+            "wakeups_per_cycle": None if n.get("wakeups_run") is None or not cycles else n["wakeups_run"] / cycles,
             "cycles": n.get("cycles"),
             "misses": n.get("misses"),
             **({"missing": True} if n.get("missing") else {}),
@@ -718,6 +719,7 @@ def node_figures(run: StackRun | None) -> dict[str, dict]:
         "lateness_is": "the tap polls every 5 ms; no lateness recorded",
         "cpu_run_s": tap.get("cpu_run_s"),
         "cpu_per_cycle_us": per_cycle(tap.get("cpu_run_s")),
+        "wakeups_per_cycle": None if tap.get("polls_run") is None or not cycles else tap["polls_run"] / cycles,
         "cycles": cycles,
         "not_recorded": [k for k in ("sched", "wake_lateness_us", "exec_us", "lateness_us") if tap.get(k) is None],
     }
@@ -744,17 +746,20 @@ def node_table(nodes: dict[str, dict], title: str) -> Table:
                       "(timer due to SYNC sent), dynamics = SYNC to its compute, joint_k (wake) = their wake "
                       "lateness, since their recorded lateness (SYNC arrival to compute) is always 0; "
                       "the supervisor's exec and the plant's lateness are recorded as 0 (not measured); "
-                      "CPU: run-phase CPU time / cycles. -: not in the record.")
+                      "CPU: run-phase CPU time / cycles; wakes: returns from a blocking wait (a frame or a "
+                      "timer; the tap's polls) per cycle. -: not in the record.")
     t.add_column("node", overflow="fold")
     t.add_column("scheduling", overflow="fold")
     for h in ("wake p50 / p99", "exec p50 / p99", "lateness p50 / p99"):
         t.add_column(h, justify="right", overflow="fold")
     t.add_column("CPU / cycle", justify="right", overflow="fold")
+    t.add_column("wakes", justify="right", overflow="fold")
     for name, e in nodes.items():
         label = f"{name} (wake)" if name.startswith("joint_") else name
-        cpu = e.get("cpu_per_cycle_us")
+        cpu, wakes = e.get("cpu_per_cycle_us"), e.get("wakeups_per_cycle")
         t.add_row(label, _sched_text(e.get("sched")), _pair(e.get("wake_lateness_us")),
-                  _pair(e.get("exec_us")), _pair(e.get("lateness_us")), "-" if cpu is None else f"{_us(cpu)} us")
+                  _pair(e.get("exec_us")), _pair(e.get("lateness_us")), "-" if cpu is None else f"{_us(cpu)} us",
+                  "-" if wakes is None else f"{wakes:.2f}")
     return t
 
 

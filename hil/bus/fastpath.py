@@ -88,6 +88,36 @@ class Port:
             self.received += 1
             return can_id, raw[8 : 8 + length], ts
 
+    def recv_all(self) -> list[tuple[int, bytes, float]]:
+        """Every data frame queued now, as `recv` gives them one at a time, in one list (one call a wake-up)."""
+        one = self._one
+        if one is None:
+            out = []
+            while (rx := self.recv()) is not None:
+                out.append(rx)
+            return out
+        own, out = self._own, []
+        append = out.append
+        while True:
+            try:
+                raw, anc, _, addr = one.recvmsg(udp.CANFD_MTU, _ANCILLARY, _DONTWAIT)
+            except BlockingIOError:
+                return out
+            if addr == own or len(raw) < 8:
+                self.dropped += 1
+                continue
+            if anc and anc[0][1] == _SO_TIMESTAMPNS:
+                sec, nsec = _TIMESPEC.unpack(anc[0][2])
+                ts = sec + nsec * 1e-9
+            else:
+                ts = _stamp(anc)
+            can_id, length = _HEADER.unpack_from(raw)
+            if can_id & _FLAGS or length > len(raw) - 8:
+                self.dropped += 1
+                continue
+            self.received += 1
+            append((can_id, raw[8 : 8 + length], ts))
+
     def recv_raw(self) -> tuple[bytes, float, int] | None:
         """The next datagram as the wire carries it (SocketCAN's can_frame or canfd_frame), its kernel
         receive time and recvmsg's flags (SocketCAN: MSG_DONTROUTE on a frame sent from this host),

@@ -57,7 +57,7 @@ JOINT_BUSES = ("ctrl", "wiring")
 # Frames sent on every bus the node is on (the run commands reach the plant too).
 ALL_BUSES = frozenset({"RUN_CONTROL"})
 MAX_WAIT_S = 0.5  # the longest the loop sleeps without looking at its timers
-Reader = Callable[[], fastpath.Received]
+Reader = Callable[[], list[tuple[int, bytes, float]]]  # every data frame queued now
 Writer = Callable[[int, bytes, bool, bool], None]
 # How a received id is handled: its handler, and the DBC's compiled decoder for it (hil.bus.compiled: the
 # frame, or None when the codec's generic path must decide), looked up once per id at open.
@@ -112,6 +112,7 @@ class Shell:
         # Python list (a float stored in a numpy array costs a conversion on the 2 ms path).
         self.wakes_us = [math.nan] * WAKE_RING
         self.n_wakes = 0
+        self.wakeups_run = 0  # returns from a blocking wait (a frame or a timer) while in RUN: each costs its own
         self.in_run = False
         self.cpu_run = 0.0  # CPU seconds while the node was in RUN
         # Frame faults (hil.bus.frame_faults): None without, so the 2 ms path pays one test for them.
@@ -122,6 +123,8 @@ class Shell:
         plan = node_plan(cfg, self.node.n_cycles)
         self.gate: Gate | None = Gate(plan, role, self.node) if plan.own(role) else None
         self.rejoin = rejoin
+        # How a received frame is handled: without node or lockstep frame faults, by the plain path.
+        self.deliver = self._deliver if self.gate is not None or self.absent is not None else self._deliver_plain
         if self.gate is not None and rejoin is not None:
             self.gate.kill_at = None  # the fresh process is not killed again
 
@@ -164,13 +167,14 @@ class Shell:
         p = fastpath.port(bus)
         if p is not None:
             self.ports[name] = p
-            return p.recv, p.send
+            return p.recv_all, p.send
 
-        def recv() -> fastpath.Received:
+        def recv() -> list[tuple[int, bytes, float]]:
+            out = []
             while (msg := bus.recv(0.0)) is not None:
                 if not (msg.is_extended_id or msg.is_remote_frame or msg.is_error_frame):
-                    return msg.arbitration_id, bytes(msg.data), msg.timestamp
-            return None
+                    out.append((msg.arbitration_id, bytes(msg.data), msg.timestamp))
+            return out
 
         def send(can_id: int, data: bytes, fd: bool, brs: bool) -> None:
             bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd,
@@ -209,6 +213,37 @@ class Shell:
                 continue
             for w in writers:
                 w(can_id, data, fd, brs)
+
+    def _deliver_plain(self, rx: tuple[int, bytes, float], routes: dict[int, Route], now: float,
+                       woke: bool = True) -> None:
+        """`_deliver` for a node without node or frame faults in lockstep (no gate, nothing absent): the
+        common case, with only the steps it takes."""
+        can_id, data, stamp = rx
+        r = routes.get(can_id)
+        if r is None:
+            self.ignored += 1
+            return
+        f = r[1](data)
+        if f is None:
+            return self._deliver(rx, routes, now, woke)  # off the compiled decoder's common case
+        arrival = stamp - self.wall_offset
+        if not now - 1.0 < arrival <= now:
+            arrival = now
+        if woke and self.in_run:
+            self.wakes_us[self.n_wakes & (WAKE_RING - 1)] = (now - arrival) * 1e6
+            self.n_wakes += 1
+        node = self.node
+        node.handled_at = now
+        out = r[0](f, arrival)
+        if node.send_delay_s > 0.0:
+            delay, node.send_delay_s = node.send_delay_s, 0.0
+            if out and self.realtime:
+                self.pending.append((arrival + delay, out))
+                out = None
+        if out:
+            self.send(out)
+        if node.unflushed:
+            node.flush()  # what the handler left for after its frames are out
 
     def _deliver(self, rx: tuple[int, bytes, float], routes: dict[int, Route], now: float,
                  woke: bool = True) -> None:
@@ -274,20 +309,20 @@ class Shell:
         os.kill(os.getpid(), signal.SIGKILL)
 
     def _poll_mailboxes(self) -> None:
-        monotonic = time.monotonic
+        monotonic, deliver = time.monotonic, self.deliver
         for recv, routes in self.mailboxes:
-            while (rx := recv()) is not None:
-                self._deliver(rx, routes, monotonic(), woke=False)
+            for rx in recv():
+                deliver(rx, routes, monotonic(), False)
 
     def _drain(self, fd: int) -> None:
         recv, routes = self.wake[fd]
-        monotonic = time.monotonic
+        monotonic, deliver = time.monotonic, self.deliver
         polled = not self.mailboxes
-        while (rx := recv()) is not None:
+        for rx in recv():
             if not polled and (self.poll_ids is None or rx[0] in self.poll_ids):
                 self._poll_mailboxes()  # what waited there arrived before the frame that woke us
                 polled = True
-            self._deliver(rx, routes, monotonic())
+            deliver(rx, routes, monotonic())
 
     def _flush_pending(self, now: float) -> None:
         """Send the held frames that are due. No spinning: a modeled compute time is kept to
@@ -315,6 +350,8 @@ class Shell:
                         self._drain(fd)
                 else:
                     time.sleep(wait)
+                if self.in_run:
+                    self.wakeups_run += 1
                 self._track_state()
                 continue
             while now < due:  # within spin_s of a punctual timer
@@ -418,6 +455,7 @@ class Shell:
                 bus_stats[name] = {"fast_path": True, "fast_received": p.received, "fast_dropped": p.dropped}
         stats["bus"] = bus_stats
         stats["wake_lateness_us"] = percentiles(np.asarray(self.wakes_us))
+        stats["wakeups_run"] = self.wakeups_run
         ru = resource.getrusage(resource.RUSAGE_SELF)
         stats["cpu_s"] = {"user": ru.ru_utime, "system": ru.ru_stime}
         stats["cpu_run_s"] = self.cpu_run + _cpu() if self.in_run else self.cpu_run

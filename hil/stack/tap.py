@@ -86,6 +86,7 @@ class BusTap:
         self._times: dict[str, dict[tuple[int, int, int], float]] = {b: {} for b in BUSES}
         self.opened = dict.fromkeys(BUSES, False)
         self.cpu_at_start: float | None = None
+        self.polls_run = 0  # polls in the run phase (its wake-ups)
         self.cpu_at_stop: float | None = None
         self.stopping = False
         self.sched: dict | None = None  # what the launcher got for this process
@@ -105,6 +106,8 @@ class BusTap:
                 # Polled, not woken: a tap waiting in select would be woken by every frame, and
                 # each such wake-up costs the frame's sender as much as the tap.
                 time.sleep(POLL_S)
+                if self.cpu_at_start is not None and self.cpu_at_stop is None:
+                    self.polls_run += 1
                 # The buses in turns, a batch each, so that a busy one cannot keep the other waiting.
                 while sum(self._drain(b, BATCH) for b in BUSES):
                     pass
@@ -302,7 +305,8 @@ class BusTap:
         run_cpu = None
         if self.cpu_at_start is not None:
             run_cpu = (self.cpu_at_stop if self.cpu_at_stop is not None else _cpu()) - self.cpu_at_start
-        record = {"name": "bus_tap", "bus": summary, "cpu_s": _cpu(), "cpu_run_s": run_cpu, "sched": self.sched}
+        record = {"name": "bus_tap", "bus": summary, "cpu_s": _cpu(), "cpu_run_s": run_cpu, "sched": self.sched,
+                  "polls_run": self.polls_run}
         d = self.out / "nodes"
         d.mkdir(parents=True, exist_ok=True)
         (d / f"{TAP_FILE}.tmp").write_text(json.dumps(record, indent=1, default=float))
