@@ -81,11 +81,14 @@ class JointCtrl(NodeBase):
             "ENCODER" + sfx: self.on_encoder,
             "EMCY_PLANT": self.on_plant_emcy,  # the amplifier's status line (its current-limit flag)
         }
-        # Setpoints come a cycle ahead, from the supervisor that sends SYNC: they wait in a mailbox
-        # and are read when SYNC wakes the controller. So does the encoder count in realtime (it is
-        # needed only at SYNC); in lockstep the count wakes it, since it may come after SYNC.
-        self.mailbox = frozenset({"SETPOINT" + sfx, *(("ENCODER" + sfx,) if self.realtime else ())})
-        self.polls_on = frozenset({"SYNC"})  # what waits there is needed at SYNC only
+        # Setpoints come a cycle ahead, from the supervisor that sends SYNC: they wait in a mailbox.
+        # In realtime SYNC wakes the controller and the count waits in a mailbox too (the plant
+        # published it long before). In lockstep the supervisor sends SYNC(k + 1) as soon as the
+        # torques of k are out, while the plant is still stepping: the count of k + 1 comes last,
+        # so it wakes the controller and SYNC waits (two wake-ups a cycle, not three).
+        wake = "SYNC" if self.realtime else "ENCODER" + sfx
+        self.mailbox = frozenset({"SETPOINT" + sfx, "ENCODER" + sfx, "SYNC"} - {wake})
+        self.polls_on = frozenset({wake})  # what waits there is needed with it only
         self._State, self._Dac = codec.frame("JOINT_STATE" + sfx), codec.frame("DAC" + sfx)
         self.torque_id = codec.frame_id("TORQUE_CMD")
         # Built positionally on the 2 ms path (no keyword parsing), so the layout is checked once here.
@@ -110,7 +113,7 @@ class JointCtrl(NodeBase):
         self.sync_time = 0.0
         self.cycle = -1  # cycle computed last
         self.waiting = False  # state sent, torque not yet applied
-        self.retry_due = NEVER  # lockstep: when to look for a late setpoint again
+        self.retry_due = NEVER  # lockstep: when to look for a late setpoint or count again
         self.deferred_sync: tuple[int, float] | None = None
         self.streak = 0  # consecutive cycles missed
         self.watchdog = cfg.safety.watchdog_cycles
@@ -162,6 +165,14 @@ class JointCtrl(NodeBase):
         self.sp[k & 3] = (f.q_d, f.qd_d, f.qdd_d)
         self.sp_cycle[k & 3] = k
         return self._try_compute(now)
+
+    def on_run_control(self, f: Frame, now: float) -> list[Frame]:
+        out = super().on_run_control(f, now)
+        if self.state == "RUN" and not self.realtime:
+            # Lockstep: SYNC(0) comes after START and waits in the mailbox, and the count of cycle 0 is in
+            # already (published before the run): a look into the mailbox soon.
+            self.retry_due = now + MAILBOX_RETRY_S
+        return out
 
     def on_plant_emcy(self, f: Frame, now: float) -> list[Frame]:
         """This joint's amplifier limits its current (or stopped): reported on the control bus."""
@@ -284,9 +295,13 @@ class JointCtrl(NodeBase):
     def _try_compute(self, now: float) -> list[Frame]:
         k = self.sync_cycle
         if k < 0 or k == self.cycle or self.state != "RUN":
+            if not self.realtime and self.state == "RUN" and self.enc_cycle > self.cycle and k < self.enc_cycle:
+                # Lockstep: the count of the next cycle woke it before its SYNC was in the mailbox (frames
+                # of two groups are not ordered strictly): a look again soon.
+                self.retry_due = now + MAILBOX_RETRY_S
             return []
         if self.enc_cycle != k and not self.realtime:
-            return []  # lockstep: wait for this cycle's encoder
+            return []  # lockstep: wait for this cycle's count, which wakes it
         r = k & 3
         if self.sp_cycle[r] != k and not self.realtime and self.sp_bad[r] != k:
             self.retry_due = now + MAILBOX_RETRY_S
@@ -310,6 +325,7 @@ class JointCtrl(NodeBase):
             sp = self.sp_used
         self.sp_used = sp
         q_d, qd_d, qdd_d = sp
+        self.retry_due = NEVER  # computing: nothing to look for any more this cycle
         q = encoder_angle(self.enc, self.cpr)
         check = self._check_encoder(k) if fresh and not self.safe else 0
         if fresh and check != CHECK_JUMP:  # an implausible reading does not feed the velocity
