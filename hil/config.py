@@ -237,9 +237,10 @@ class TimingSection(_Strict):
     # Realtime: the supervisor sleeps to this long before a release, then spins to it. Under
     # SCHED_FIFO the sleep alone is punctual; under SCHED_OTHER 300 us helps (measured-here.md).
     spin_us: float = Field(0.0, ge=0.0, le=2000.0)
-    # Realtime: hold /dev/cpu_dma_latency at 0 for the run (Linux PM QoS), so that an idle CPU polls
-    # instead of halting and a wake-up does not start cold, as cyclictest does by default. "auto"
-    # (and true): where it is permitted (root); the summary says whether it was held; false: never.
+    # Hold /dev/cpu_dma_latency at 0 for the run (Linux PM QoS), so that an idle CPU polls instead of
+    # halting and a wake-up does not start cold, as cyclictest does by default: realtime holds its cycle
+    # better, lockstep runs faster (each cycle is a chain of wake-ups). "auto" (and true): where it is
+    # permitted (root); the summary says whether it was held; false: never.
     idle_poll: bool | Literal["auto"] = "auto"
     # Each process on its own CPU of the process table's layout (`hil.stack.processes`, `cpu_lane`), so that it
     # wakes where its caches still hold it. "auto": wherever SCHED_FIFO was granted and there are two CPUs or more

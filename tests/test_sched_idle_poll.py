@@ -1,4 +1,4 @@
-"""`timing.idle_poll`: the launcher's PM QoS request (/dev/cpu_dma_latency = 0) for a realtime run."""
+"""`timing.idle_poll`: the launcher's PM QoS request (/dev/cpu_dma_latency = 0) for a run."""
 
 from __future__ import annotations
 
@@ -9,12 +9,13 @@ from hil.config import load_config
 from hil.stack.sched import IdlePoll
 
 
-def test_lockstep_asks_for_nothing(tmp_path: Path) -> None:
+def test_lockstep_asks_too(tmp_path: Path) -> None:
     target = tmp_path / "qos"
     target.write_bytes(b"")
-    ip = IdlePoll(load_config(), str(target))
-    assert ip.record == {"requested": False, "held": False, "why": "lockstep"} and ip.fd is None
-    assert target.read_bytes() == b""
+    ip = IdlePoll(load_config(), str(target))  # lockstep: a cycle is a chain of wake-ups
+    assert ip.record == {"requested": True, "held": True, "why": None} and ip.fd is not None
+    assert target.read_bytes() == struct.pack("i", 0)
+    ip.close()
 
 
 def test_realtime_writes_zero_and_holds_it_until_closed(tmp_path: Path) -> None:

@@ -383,7 +383,7 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
     stack = Stack(cfg, out, con)
     from hil.stack.sched import IdlePoll
 
-    idle = IdlePoll(cfg)  # realtime: idle CPUs poll for the run (timing.idle_poll)
+    idle = IdlePoll(cfg)  # idle CPUs poll for the run (timing.idle_poll)
     if viz.plan is None:
         stack.skip.add("monitor")
     con.print(f"hil run: {cfg.run.scheme} on {cfg.run.trajectory}, {cfg.run.mode}, "

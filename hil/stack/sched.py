@@ -72,17 +72,18 @@ DMA_LATENCY = "/dev/cpu_dma_latency"
 
 
 class IdlePoll:
-    """Realtime: the run's CPUs kept out of deep idle (`timing.idle_poll`). Writing 0 to
+    """The run's CPUs kept out of deep idle (`timing.idle_poll`), in both modes. Writing 0 to
     /dev/cpu_dma_latency is a PM QoS request that holds while the file stays open: idle CPUs then
     poll, and a node woken by a frame does not first wait for its CPU to leave a halt (on this VM the
-    difference is most of a wake-up's cost, measured-here.md). The request ends with the launcher."""
+    difference is most of a wake-up's cost, measured-here.md). Realtime holds its deadlines better; a
+    lockstep cycle, a chain of a dozen wake-ups, runs faster. The request ends with the launcher."""
 
     def __init__(self, cfg: RunConfig, path: str = DMA_LATENCY) -> None:
         self.fd: int | None = None
-        self.record: dict = {"requested": cfg.run.mode == "realtime" and cfg.timing.idle_poll is not False,
+        self.record: dict = {"requested": cfg.timing.idle_poll is not False,
                              "held": False, "why": None}
         if not self.record["requested"]:
-            self.record["why"] = "lockstep" if cfg.run.mode != "realtime" else "timing.idle_poll = false"
+            self.record["why"] = "timing.idle_poll = false"
             return
         try:
             self.fd = os.open(path, os.O_WRONLY)
