@@ -15,8 +15,11 @@ the same node code runs on every bus python-can opens.
 
 from __future__ import annotations
 
+import array
+import fcntl
 import socket
 import struct
+import termios
 from collections import deque
 from collections.abc import Callable
 
@@ -29,6 +32,7 @@ _TIMESPEC = struct.Struct("@ll")
 _ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size)
 _SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 _DONTWAIT = socket.MSG_DONTWAIT
+_FIONREAD = termios.FIONREAD
 _FLAGS = 0xE0000000  # EFF, RTR, ERR: none of them on the stack's frames
 _PACK_FD, _PACK_CLASSIC = udp._FD.pack, udp._CLASSIC.pack
 _FDF, _FDF_BRS = udp._CANFD_FDF, udp._CANFD_FDF | udp._CANFD_BRS
@@ -54,6 +58,10 @@ class Port:
         self._batch: deque[tuple[bytes, float, int]] = deque()
         self._send = send
         self._own = own  # the source address of our own datagrams (udp), whose echoes are dropped
+        # UDP sockets answer FIONREAD (the next datagram's length); SocketCAN's raw sockets need not.
+        self._ask = fcntl.ioctl if own is not None and self._one is not None else None
+        self._fd = rx[0].fileno() if rx else -1
+        self._queued = array.array("i", [0])
         self.sent = 0
         self.received = 0
         self.dropped = 0  # echoes, and frames that are not the stack's (error, remote, extended, short)
@@ -96,7 +104,7 @@ class Port:
             while (rx := self.recv()) is not None:
                 out.append(rx)
             return out
-        own, out = self._own, []
+        own, out, queued, fd, ask = self._own, [], self._queued, self._fd, self._ask
         append = out.append
         while True:
             try:
@@ -117,6 +125,13 @@ class Port:
                 continue
             self.received += 1
             append((can_id, raw[8 : 8 + length], ts))
+            # A UDP socket says how long its next datagram is (0: none queued): cheaper than the
+            # BlockingIOError of a read that finds nothing. A zero-length datagram reads as none
+            # here, and the next call's first read takes it off.
+            if ask is not None:
+                ask(fd, _FIONREAD, queued, True)
+                if not queued[0]:
+                    return out
 
     def recv_raw(self) -> tuple[bytes, float, int] | None:
         """The next datagram as the wire carries it (SocketCAN's can_frame or canfd_frame), its kernel
