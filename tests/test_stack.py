@@ -317,9 +317,16 @@ def signal_joint_mid_run(stack_runner, tmp_path: Path, name: str, over: dict, jo
                                   stderr=subprocess.STDOUT)
         try:
             wait_for_syncs(proc, out, 20, time.monotonic() + 120)  # until the run is under way
-            procs = shell_processes(out)
-            roles = {args[1]: pid for pid, args in procs.items()}
-            assert set(roles) == {*NODES, "bus_tap"}
+            # Every row of the process table, by its title (read from /proc: a moment's retry where a
+            # loaded machine shows one half-way through its exec of the title).
+            want, until = {*NODES, "bus_tap"}, time.monotonic() + 5.0
+            while True:
+                procs = shell_processes(out)
+                roles = {args[1]: pid for pid, args in procs.items()}
+                if set(roles) == want or time.monotonic() > until:
+                    break
+                time.sleep(0.1)
+            assert set(roles) == want, procs
             here = os.readlink("/proc/thread-self/ns/net")
             for pid in procs:  # the nodes run in this test's network namespace...
                 assert os.readlink(f"/proc/{pid}/ns/net") == here
