@@ -271,7 +271,7 @@ def test_printed_rows() -> None:
     for text in ("dynamics deadline misses", "torque latency p50", "torque latency p99",
                  "supervisor release lateness p99", "cyclictest wake-up latency p99", "stack's CPU",
                  "real-time factor", "start-up", "whole T1 run", "loaded: dynamics deadline misses",
-                 "joint controllers' wake lateness", "joint_1 (wake)", "bus_tap", "FIFO 80",
+                 "joint controllers' wake lateness", "joint_1", "bus_tap", "FIFO 80",
                  "load average 7.10 5.00 2.20", "CPU busy 93%", "Intel(R) Xeon(R) Processor", "nproc 2"):
         assert text in out, text
     assert "<= 1% (aim 0.1%)" in out and ">= 3x (aim 6x)" in out and "<= 1.5 s" in out

@@ -743,7 +743,7 @@ def _pair(d: dict | None) -> str:
 def node_table(nodes: dict[str, dict], title: str) -> Table:
     t = Table(title=title, title_justify="left", caption_justify="left",
               caption="wake: frame arrival to handling; exec: compute per cycle; lateness: supervisor = release "
-                      "(timer due to SYNC sent), dynamics = SYNC to its compute, joint_k (wake) = their wake "
+                      "(timer due to SYNC sent), dynamics = SYNC to its compute, joint_k = their wake "
                       "lateness, since their recorded lateness (SYNC arrival to compute) is always 0; "
                       "the supervisor's exec and the plant's lateness are recorded as 0 (not measured); "
                       "CPU: run-phase CPU time / cycles; wakes: returns from a blocking wait (a frame or a "
@@ -755,7 +755,7 @@ def node_table(nodes: dict[str, dict], title: str) -> Table:
     t.add_column("CPU / cycle", justify="right", overflow="fold")
     t.add_column("wakes", justify="right", overflow="fold")
     for name, e in nodes.items():
-        label = f"{name} (wake)" if name.startswith("joint_") else name
+        label = name
         cpu, wakes = e.get("cpu_per_cycle_us"), e.get("wakeups_per_cycle")
         t.add_row(label, _sched_text(e.get("sched")), _pair(e.get("wake_lateness_us")),
                   _pair(e.get("exec_us")), _pair(e.get("lateness_us")), "-" if cpu is None else f"{_us(cpu)} us",
