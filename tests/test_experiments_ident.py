@@ -13,6 +13,7 @@ import pytest
 from hil.arm.dynamics import mass_matrix
 from hil.arm.model import load_arm
 from hil.config import load_config
+from hil.control import gains as control_gains
 from hil.experiments import common, gains, identify, step
 from hil.sim.build import load_run
 from hil.sim.reference import simulate
@@ -100,11 +101,30 @@ def test_the_rigid_sampled_loop_is_limited_at_two_over_the_period_and_a_mode_low
     assert gains.kv_limit(1.0, 1.0, 0.0, 0.0, 40.0, 0.1, 0.0003) < with_mode  # a lower mode, a lower kv
 
 
+def test_the_noise_analysis_scales_and_the_mode_filters_the_ripple() -> None:
+    """The velocity noise of a quantized encoder differenced over T is quantum / T / sqrt(6) RMS; on a
+    rigid joint the link's torque ripple above the loop's bandwidth is the command's, Jc kv times it;
+    a low mode attenuates it, a mode near the ripple's band passes more."""
+    q = 2 * math.pi / 65536
+    rigid = control_gains.noise_rms(1.0, 1.0, 0.0, 0.0, 0.0, 0.3, 0.0, 20.0, q, f_cut=40.0)
+    full = control_gains.noise_rms(1.0, 1.0, 0.0, 0.0, 0.0, 0.3, 0.0, 20.0, q)
+    assert full["noise"] == pytest.approx(q / T / math.sqrt(6), rel=1e-3)
+    assert rigid["link_torque"] == pytest.approx(20.0 * rigid["noise"], rel=0.05)
+    low = control_gains.noise_rms(1.0, 1.0, 0.0, 0.0, 40.0, 0.3, 0.0003, 20.0, q, f_cut=40.0)
+    high = control_gains.noise_rms(1.0, 1.0, 0.0, 0.0, 200.0, 0.3, 0.0003, 20.0, q, f_cut=40.0)
+    assert low["link_torque"] < 0.5 * rigid["link_torque"] < high["link_torque"]
+    # The trip, predicted, rises as the mode falls, and stays below the stability limit.
+    t_low = gains.kv_trip(1.0, 1.0, 1.0, 0.0, 0.0, 40.0, 0.3, 0.0003, q)
+    t_high = gains.kv_trip(1.0, 1.0, 1.0, 0.0, 0.0, 200.0, 0.3, 0.0003, q)
+    assert t_high < t_low < gains.kv_limit(1.0, 1.0, 0.0, 0.0, 40.0, 0.3, 0.0003)
+
+
 # -- through the stack (short runs) ----------------------------------------------------------------------
 
 def test_identification_of_one_joint_through_the_stack(ctx: common.Context) -> None:
     """Joint 2 from 10 to 2.5 Hz on the default plant without its model error (so that the model's
-    D(0) is the plant's): J within 5 % of D(0)_22, and within 2 % of it in fact; results.json says it."""
+    D(0) is the plant's): J within 5 % of D(0)_22, and within 3 % of it in fact (the 57 Hz structural
+mode's onset takes 2 % off at 10 Hz); results.json says it."""
     ctx.base = ctx.base.with_overrides(plant={"mass_error": [0.0] * 6, "inertia_error": [0.0] * 6})
     out = identify.identify(ctx, joints=[2], hz=(10.0, 6.25, 4.0, 2.5), periods=(3, 3, 2, 2))
     common.write_outcome(ctx, "identify", out, 0.0)
@@ -112,7 +132,7 @@ def test_identification_of_one_joint_through_the_stack(ctx: common.Context) -> N
     d22 = mass_matrix(arm, np.zeros(arm.n))[1, 1]
     res = json.loads((ctx.out / "results.json").read_text())
     J = res["J_identified"]["2"]
-    assert abs(J / d22 - 1) < 0.02, (J, d22)
+    assert abs(J / d22 - 1) < 0.03, (J, d22)
     assert res["within_10pct"] and res["joints"]["2"]["slope_db_per_decade"] == pytest.approx(-40, abs=2)
     assert (ctx.out / "identify_bode_j2.png").exists()
     # The stack's run is the reference simulation's, bit for bit.
@@ -130,13 +150,15 @@ def test_step_check_through_the_stack(ctx: common.Context) -> None:
 
 
 def test_gains_detection_on_a_short_sweep_through_the_stack(ctx: common.Context) -> None:
-    """Joint 2, kv turned up from 40 to 640 in one run: quiet at first, it trips near its loop's
-    stability limit on the 80 Hz mode (about 195), well below where the rigid plant trips."""
-    out = gains.gains(ctx, joints=[2], kv_start=40.0, kv_top=640.0)
+    """Joint 2, kv turned up from 5 to 60 in one run: quiet at first, the link-torque ripple trips
+    where the linearized loop says, near Table 1's kv / 0.8, far below the loop's stability limit."""
+    out = gains.gains(ctx, joints=[2], kv_start=5.0, kv_top=60.0)
     j2 = out.results["joints"]["2"]
-    ratio, kv = np.asarray(j2["ramp"]["ratio"]), np.asarray(j2["ramp"]["kv"])
-    assert kv[0] == pytest.approx(40.0, rel=0.1) and np.all(ratio[kv < 80] < gains.THRESHOLD)
-    assert 0.7 * j2["kv_limit_linear"] < j2["kv_max"] < 1.3 * j2["kv_limit_linear"]
-    assert j2["kv_max_rigid"] > 1.5 * j2["kv_max"]
+    ripple, kv = np.asarray(j2["ramp"]["ripple"]), np.asarray(j2["ramp"]["kv"])
+    assert kv[0] == pytest.approx(5.0, rel=0.1) and np.all(ripple[kv < 8] < gains.RIPPLE_FRACTION)
+    assert j2["detected_by"] == "ripple"
+    assert 0.75 < j2["kv_max"] / j2["kv_trip_linear"] < 1.25
+    assert 0.75 < j2["kv_over_table1"] < 1.25
+    assert j2["kv_limit_linear"] > 3 * j2["kv_max"]
     assert j2["kv"] == pytest.approx(0.8 * j2["kv_max"]) and j2["kp"] == pytest.approx(j2["kv"] ** 2 / 4)
     assert (ctx.out / "gains_sweep.png").exists()

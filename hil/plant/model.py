@@ -62,6 +62,7 @@ class Plant:
         self.prm[physics.PEPS] = cfg.coulomb_smoothing_rad_s
         self.prm[physics.PW] = 2.0 * np.pi * np.asarray(cfg.mode_hz)
         self.prm[physics.PZ] = cfg.mode_damping
+        self._has_mode = self.prm[physics.PW] > 0
         for j in cfg.locked_joints:
             self.prm[physics.PLOCK, j - 1] = 1.0
         self.ws = self.arm.workspace()
@@ -107,6 +108,12 @@ class Plant:
         n = self.n
         ta = self.x[2 * n : 3 * n] if self.cfg.amp_time_constant_s > 0 else self.tau_cmd
         return np.where(self.prm[physics.PW] > 0, self.x[3 * n : 4 * n], ta)
+
+    def applied_torque_into(self, out: np.ndarray) -> None:
+        """`applied_torque` written into `out` (no allocation: it is recorded every cycle)."""
+        n = self.n
+        out[:] = self.x[2 * n : 3 * n] if self.cfg.amp_time_constant_s > 0 else self.tau_cmd
+        np.copyto(out, self.x[3 * n : 4 * n], where=self._has_mode)
 
     def set_dac(self, j: int, code: float, cycle: int = -1) -> None:
         """The amplifier's torque for cycle's DAC code, clipped at its current limit (which raises

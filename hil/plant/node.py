@@ -41,6 +41,9 @@ class PlantNode(NodeBase):
         self.tr = {
             "q_true": np.full((n_cycles + 1, n), np.nan),
             "qd_true": np.full((n_cycles + 1, n), np.nan),
+            # The torque reaching each link (the structural mode's output: what the structure carries),
+            # sampled: the gain design's detection measures its ripple (hil.experiments.gains).
+            "tau_link": np.full((n_cycles + 1, n), np.nan),
             "tau_cmd": np.full((n_cycles, n), np.nan),
             "enc_true": np.full((n_cycles + 1, n), np.nan),
             # Each amplifier's current-limit flag: it clipped the torque of that cycle's code.
@@ -54,6 +57,7 @@ class PlantNode(NodeBase):
         if k <= self.n_cycles:
             self.tr["q_true"][k] = self.plant.q
             self.tr["qd_true"][k] = self.plant.qd
+            self.plant.applied_torque_into(self.tr["tau_link"][k])
 
     def _encoders(self, k: int) -> list[Frame]:
         out: list[Frame] = []
