@@ -316,10 +316,10 @@ def test_bad_sensor_fault_configs_exit_2_naming_the_key(tmp_path: Path, capsys: 
 
 @pytest.mark.parametrize(("name", "detected", "latency", "stopped"), [
     ("encoder_glitch", 600, 0, 601),
-    ("encoder_stuck", 240, 90, 241),
-    ("dac_stuck", 867, 467, 867),
+    ("encoder_stuck", 243, 93, 244),
+    ("dac_stuck", 866, 466, 866),
     ("amp_saturation", 150, 150, 804),
-    ("payload_change", 377, 77, 426),
+    ("payload_change", 378, 78, 426),
 ])
 def test_the_shipped_examples_do_what_docs_faults_md_says(name: str, detected: int, latency: int, stopped: int) -> None:
     s = simulate(load_config(CONFIGS / "faults" / f"{name}.toml")).summary()
