@@ -14,13 +14,14 @@ estimate carry its quantization noise.
 
 Detection, in windows of WINDOW samples (half-overlapping) along the run: the RMS above F_CUT_HZ
 (Hann window) of the torque reaching the link (the structural mode's output, the plant's `tau_link`,
-what the structure carries). The noise "excites the unmodeled dynamics" once that ripple is
-RIPPLE_FRACTION of the joint's current limit, or once the torque command saturates (a loop gone
-unstable first). kv_max is the knob's value at the centre of that window. This is an amplitude
-criterion, as the paper's was (it stopped when the noise was seen to excite the structure): it trips
-well below the loop's stability limit, which leaves the margin IJC needs on the moving, coupled arm.
-An earlier criterion here (link vibration as large as the velocity noise driving it) tripped at the
-stability limit itself, 2.8-14x above Table 1's kv with the modes then in the plant.
+what the structure carries), its power averaged over SMOOTH neighbouring windows. The noise
+"excites the unmodeled dynamics" once that ripple is RIPPLE_FRACTION of the joint's current limit,
+or once the torque command saturates (a loop gone unstable first). kv_max is the knob's value at
+the centre of that window. This is an amplitude criterion, as the paper's was (it stopped when the
+noise was seen to excite the structure): it trips well below the loop's stability limit, which
+leaves the margin IJC needs on the moving, coupled arm. An earlier criterion here (link vibration
+as large as the velocity noise driving it) tripped at the stability limit itself, 2.8-14x above
+Table 1's kv with the modes then in the plant.
 
 The same ramp on the rigid plant (no lag, no mode: the link sees the held command itself) shows what
 the mode does to the ripple. The linearized loop (`hil.control.gains.noise_rms`: inertia, viscous
@@ -44,7 +45,7 @@ from hil.experiments.common import Context, Outcome, md_table, overrides, pyplot
 from hil.plant.model import true_arm
 
 KV_START = 10.0  # 1/s, at the end of the fade-in
-KV_DOUBLING_S = 0.5
+KV_DOUBLING_S = 1.0  # slow enough that each kv gets a few windows of data (the ripple is noise)
 KV_TOP = 1280.0  # beyond the rigid sampling limit (~1000): the ramp goes on to here
 F_CUT_HZ = 40.0  # above every Table 1 velocity loop's bandwidth (110 rad/s = 17.5 Hz)
 # The detection's one constant: the noise "excites the structure" once the ripple of the torque that
@@ -54,7 +55,11 @@ F_CUT_HZ = 40.0  # above every Table 1 velocity loop's bandwidth (110 rad/s = 17
 # (hil.control.gains.noise_rms), where the paper stopped. One number for all six joints, fitted once
 # (docs/paper/gains.md): with it and the plant's modes the procedure lands on Table 1's kv.
 RIPPLE_FRACTION = 0.0031
-WINDOW = 64  # samples: 0.128 s, kv rises 19 % over one
+WINDOW = 64  # samples: 0.128 s, kv rises 9 % over one
+# The ripple's power is averaged over this many half-overlapping windows (centred: 0.256 s, kv rising
+# 19 % over it): one window's RMS of a narrow-band noise scatters by +-30 %, which moved the trip by
+# as much from one noise realization to the next.
+SMOOTH = 3
 SINE_HZ = 2.0
 SINE_VELOCITY = 0.3  # rad/s
 FRACTION = 0.8
@@ -92,16 +97,20 @@ def band_rms(x: np.ndarray, T: float, f_cut: float) -> float:
     return math.sqrt(2.0 * float(np.sum(np.abs(X[f >= f_cut]) ** 2)) / (x.size * float(np.sum(w * w))))
 
 
-def ripple(tau_link: np.ndarray, T: float, start: int, window: int = WINDOW,
-           f_cut: float = F_CUT_HZ) -> tuple[np.ndarray, np.ndarray]:
+def ripple(tau_link: np.ndarray, T: float, start: int, window: int = WINDOW, f_cut: float = F_CUT_HZ,
+           smooth: int = SMOOTH) -> tuple[np.ndarray, np.ndarray]:
     """Per half-overlapping window from cycle `start` on: its centre (cycle) and the RMS above f_cut of
-    the torque reaching the link (the structural mode's output, the plant's `tau_link`)."""
+    the torque reaching the link (the structural mode's output, the plant's `tau_link`), its power
+    averaged with the `smooth` // 2 windows either side."""
     n = tau_link.size
-    centres, rms = [], []
+    centres, power = [], []
     for a in range(start, n - window + 1, window // 2):
         centres.append(a + window // 2)
-        rms.append(band_rms(tau_link[a:a + window], T, f_cut))
-    return np.asarray(centres), np.asarray(rms)
+        power.append(band_rms(tau_link[a:a + window], T, f_cut) ** 2)
+    p = np.asarray(power)
+    h = smooth // 2
+    rms = np.sqrt([p[max(0, i - h):i + h + 1].mean() for i in range(p.size)])
+    return np.asarray(centres), rms
 
 
 def detect(run: Any, joint: int, limit: float) -> dict[str, Any]:
@@ -128,6 +137,8 @@ def detect(run: Any, joint: int, limit: float) -> dict[str, Any]:
     k = min(ks) if ks else None
     return {"kv_max": float(kv_at(k)) if k is not None else math.nan, "cycle": k,
             "by": None if k is None else ("saturation" if k == k_sat else "ripple"),
+            # Tripped in the ramp's first window: kv_max is at most this (the ramp started too high).
+            "at_start": bool(hit.size and hit[0] == 0 and k == k_rip),
             "kv": kv_at(centres).tolist(), "ripple": [min(float(r), 1e3) for r in frac]}
 
 
@@ -237,6 +248,7 @@ def gains(ctx: Context, joints: list[int] | None = None, kv_start: float = KV_ST
             "kv_max": kv_max, "detected_by": found[j]["by"], "kv": kv_d, "kp": kp_d,
             "kv_table1": kv_table[i], "kp_table1": kp_table[i], "kv_over_table1": kv_d / kv_table[i],
             "kv_max_rigid": rigid[j]["kv_max"], "rigid_detected_by": rigid[j]["by"],
+            "kv_max_rigid_at_start": rigid[j]["at_start"],
             "kv_trip_linear": lin["kv_trip"][i], "kv_trip_rigid_linear": lin["kv_trip_rigid"][i],
             "kv_limit_linear": lin["kv_limit"][i], "kv_limit_rigid_linear": lin["kv_limit_rigid"][i],
             "margin": lin["kv_limit"][i] / kv_max if kv_max > 0 else math.nan,
@@ -247,14 +259,16 @@ def gains(ctx: Context, joints: list[int] | None = None, kv_start: float = KV_ST
         }
         rows.append([j, _kv(kv_max), _kv(kv_d), _kv(kp_d), f"{kv_table[i]:g}", f"{kp_table[i]:g}",
                      f"{kv_d / kv_table[i]:.2f}", _kv(lin["kv_trip"][i]), _kv(lin["kv_limit"][i]),
-                     _kv(rigid[j]["kv_max"]), f"{p.mode_hz[i]:g} Hz", f"{lin['mode_hz_for_table1'][i]:.3g} Hz"])
+                     ("<= " if rigid[j]["at_start"] else "") + _kv(rigid[j]["kv_max"]),
+                     f"{p.mode_hz[i]:g} Hz", f"{lin['mode_hz_for_table1'][i]:.3g} Hz"])
     fig = _plot(ctx, per_joint, kv_table)
     table = md_table(["joint", "kv_max (found)", "kv = 0.8 kv_max", "kp = kv^2/4", "Table 1 kv", "Table 1 kp",
                       "kv / Table 1", "kv_max, linear", "stability limit, linear", "kv_max, rigid plant",
                       "mode", "mode for Table 1's kv (linear)"], rows)
     near = all(1 / NEAR <= p["kv_over_table1"] <= NEAR for p in per_joint.values())
     results = {"procedure": {"kv_start": kv_start, "kv_top": kv_top, "kv_doubling_s": KV_DOUBLING_S,
-                             "window_cycles": WINDOW, "f_cut_hz": F_CUT_HZ, "ripple_fraction": RIPPLE_FRACTION,
+                             "window_cycles": WINDOW, "smooth_windows": SMOOTH, "f_cut_hz": F_CUT_HZ,
+                             "ripple_fraction": RIPPLE_FRACTION,
                              "fraction": FRACTION, "sine_hz": SINE_HZ, "sine_velocity_rad_s": SINE_VELOCITY},
                "near_table1": near, "near_factor": NEAR, "joints": per_joint}
     return Outcome(results, _report(table, fig, per_joint, near), [fig])
@@ -307,7 +321,9 @@ def _report(table: str, fig: Any, per_joint: dict[str, Any], near: bool) -> str:
                f"Table 1's kv = {ratios} (joints in order).")
     vs_lin = _span([x["kv_max"] / x["kv_trip_linear"] for x in p])
     margin = _span([x["margin"] for x in p], "{:.1f}")
-    rig = _span([x["kv_max_rigid"] / x["kv_max"] for x in p], "{:.1f}")
+    rig = _span([x["kv_max_rigid"] / x["kv_max"] for x in p if not x["kv_max_rigid_at_start"]], "{:.1f}")
+    first = [k for k, x in per_joint.items() if x["kv_max_rigid_at_start"]]
+    rig_first = f"at the start of the ramp on joint(s) {', '.join(first)} and " if first else ""
     return f"""## Gain design (the paper's section 4) on the emulated arm
 
 kp = 0; kv turned up during one run per joint (doubling every {KV_DOUBLING_S:g} s from {KV_START:g} 1/s), each joint
@@ -315,8 +331,8 @@ alone (the others locked) while it moves slowly (a {SINE_HZ:g} Hz sine at {SINE_
 count does not change and the velocity estimate carries no noise at all). The noise "excites the
 unmodeled high-frequency dynamics" once the ripple of the torque reaching the link (the structural
 mode's output) above {F_CUT_HZ:g} Hz is {100 * RIPPLE_FRACTION:.2g} % of the joint's current limit (RMS,
-windows of {WINDOW} cycles), or once the torque command saturates. kv_max is the knob's value there. Then
-kv = {FRACTION:g} kv_max and kp = kv^2/4.
+windows of {WINDOW} cycles, the power averaged over {SMOOTH} neighbouring windows), or once the torque
+command saturates. kv_max is the knob's value there. Then kv = {FRACTION:g} kv_max and kp = kv^2/4.
 
 {table}
 {verdict}
@@ -329,7 +345,8 @@ kv (the straight part of each curve) until the loop nears its stability limit. T
 the plant's inertia, viscous friction, amplifier lag, mode and delay, the quantization as white
 noise) and lies {margin} times below the loop's stability limit: the detection trips on the
 amplitude, as the paper's did, not at instability. On the rigid plant (no lag, no mode) the same
-ripple is the command's own, J kv n above {F_CUT_HZ:g} Hz: it trips at {rig} times the found kv_max.
+ripple is the command's own, J kv n above {F_CUT_HZ:g} Hz: it trips {rig_first}at {rig} times the found
+kv_max.
 The structural mode is the filter between the command's ripple and the link (attenuating it above a
 low mode, amplifying it near a high one), so it is the modes that put each joint where it lands. The
 last column is the mode frequency (same damping) at which the linearized
