@@ -5,10 +5,11 @@ mode's output `y` and its rate. The DAC's torque is held over the 2 ms period
 (zero-order hold) and the state is integrated by RK4 with `substeps` steps.
 
 Why these unmodeled dynamics: a current amplifier is a fast first-order lag, and a
-direct-drive link is not rigid, so the torque reaching the link passes a lightly
-damped resonance. Together they add phase lag at high frequency, so raising kv on a
-noisy (quantized) velocity estimate eventually excites them, which is what the
-paper's gain-design procedure relies on.
+direct-drive link is not rigid, so the torque reaching the link passes a damped
+resonance (the mode's output y, traced as `tau_link`). Raising kv on a noisy
+(quantized) velocity estimate passes more and more of that noise through the mode
+to the link, and the lag and the mode's phase eventually bound the loop's stability:
+the paper's gain-design procedure relies on the first (hil.experiments.gains).
 """
 
 from __future__ import annotations
