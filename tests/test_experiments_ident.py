@@ -162,3 +162,8 @@ def test_gains_detection_on_a_short_sweep_through_the_stack(ctx: common.Context)
     assert j2["kv_limit_linear"] > 3 * j2["kv_max"]
     assert j2["kv"] == pytest.approx(0.8 * j2["kv_max"]) and j2["kp"] == pytest.approx(j2["kv"] ** 2 / 4)
     assert (ctx.out / "gains_sweep.png").exists()
+    # The ramp through the stack is the reference simulation's, bit for bit, the link torque included.
+    run = ctx.used["joint2"]
+    ref = simulate(run.config)
+    for key in ("q_true", "tau_link", "tau_cmd", "qd_est"):
+        assert np.array_equal(run.arrays[key], ref.arrays[key], equal_nan=True), key
