@@ -335,7 +335,7 @@ class Shell:
         node = self.node
         fds = list(self.wake)
         while not node.done:
-            due = node.next_timer()
+            due = node_due = node.next_timer()
             if self.pending:
                 due = min(due, self.pending[0][0])
             if self.faults is not None:
@@ -360,7 +360,9 @@ class Shell:
                 self._flush_pending(now)
             if self.faults is not None and self.faults.due <= now:
                 self.faults.flush(now)
-            if node.next_timer() <= now:
+            # No frame was taken since node_due was asked for: it still stands (a held frame's or a delay
+            # fault's time may be what woke the loop instead).
+            if node_due <= now:
                 if self.mailboxes:
                     self._poll_mailboxes()
                 if self.gate is not None:

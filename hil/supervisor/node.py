@@ -27,6 +27,7 @@ from hil.faults.sensors import EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK, EMCY_JOINT
 from hil.node import COMMANDS, IDLE_S, NEVER, NODE_IDS, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
 from hil.trajectory import Trajectory
 
+_new_tuple = tuple.__new__  # a frame from its values in the DBC's order, as namedtuple's _make does
 SETPOINT_PHASE = 0.6  # realtime: setpoints go out at 60 % of the period, after the torques
 START_DELAY_S = 0.02  # realtime: cycle 0 starts this long after START, once every node has it
 STATS_WAIT_S = 2.0  # after the run: how long to wait for every node's STATS before SHUTDOWN
@@ -122,6 +123,8 @@ class Supervisor(NodeBase):
         self._Sync = codec.frame("SYNC")
         self._RunControl = codec.frame("RUN_CONTROL")
         self._Setpoint = [codec.frame(f"SETPOINT_J{j}") for j in range(1, self.n + 1)]
+        if any(sp._fields != ("cycle", "q_d", "qd_d", "qdd_d", "crc") for sp in self._Setpoint):
+            raise ValueError(f"SETPOINT in the DBC has signals {self._Setpoint[0]._fields}")
         # Python floats: indexing numpy arrays on the 2 ms path would make numpy scalars.
         self._q, self._qd, self._qdd = traj.q.tolist(), traj.qd.tolist(), traj.qdd.tolist()
         self.cycle = -1
@@ -176,7 +179,8 @@ class Supervisor(NodeBase):
         if k >= self.n_cycles:
             return []
         q, qd, qdd, c = self._q[k], self._qd[k], self._qdd[k], k & 0xFFFF
-        return [sp(cycle=c, q_d=q[j], qd_d=qd[j], qdd_d=qdd[j]) for j, sp in enumerate(self._Setpoint)]
+        # Built positionally (the layout is checked at start-up); the codec seals the checksum.
+        return [_new_tuple(sp, (c, q[j], qd[j], qdd[j], 0)) for j, sp in enumerate(self._Setpoint)]
 
     def _release(self, k: int, now: float) -> list[Frame]:
         """SYNC of cycle k. The setpoints of k + 1 follow a cycle ahead: at once in lockstep;
