@@ -69,12 +69,13 @@ def mass_matrix(arm: ArmModel) -> np.ndarray:
 D0 = mass_matrix(NOMINAL)
 
 
-def evaluate(label: str, plant: dict | None = None) -> dict[str, list[float]] | None:
-    """The three schemes on T1 for this plant; None (not run) when the identified J would fail."""
+def evaluate(label: str, plant: dict | None = None, admissible_only: bool = False) -> dict[str, list[float]] | None:
+    """The three schemes on T1 for this plant; with admissible_only, None (not run) when the identified J
+    would fail the paper's 10 % check."""
     cfg = BASE.with_overrides(plant=plant) if plant else BASE
     Dt = mass_matrix(pm.true_arm(NOMINAL, cfg.plant))
     j_err = np.diag(Dt)[:3] / (1 + KT[:3]) / np.diag(D0)[:3] - 1
-    if np.abs(j_err).max() > 0.10:
+    if admissible_only and np.abs(j_err).max() > 0.10:
         return None
     out = {}
     for s in SCHEMES:
@@ -122,7 +123,7 @@ def random_plants(n: int, seed: int) -> None:
         DCOM.clear()
         DCOM[(1, 0)], DCOM[(1, 1)] = rng.uniform(-0.02, 0.02), rng.uniform(-0.04, 0.04)
         out = evaluate(f"kt {KT[0]:+.3f} {KT[1]:+.3f} com2 {100 * DCOM[(1, 0)]:+.1f} "
-                       f"{100 * DCOM[(1, 1)]:+.1f} cm", plant)
+                       f"{100 * DCOM[(1, 1)]:+.1f} cm", plant, admissible_only=True)
         if out is not None:
             rows.append(out)
     ct = np.array([r["CT3"] for r in rows])
