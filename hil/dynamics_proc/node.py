@@ -85,6 +85,9 @@ class Dynamics(NodeBase):
         self.stale_streak = [0] * n
         # Load the compiled kernel now, not on the first cycle's deadline.
         rnea_k(arm.P, self.q, self.qd, self.u, 1.0, self.ws.W, self.tau)
+        # Each cycle's RNEA inputs (q, the velocity the law used, u), kept so that the torque split of the
+        # paper's Figs. 18-20 is computed once the run is over (`traces`), not in the 2 ms cycle.
+        self.split_in = np.full((n_cycles, 3, n), np.nan)
         self.tr = {
             "tau_ct": np.full((n_cycles, n), np.nan),
             "tau_inertial": np.full((n_cycles, n), np.nan),
@@ -239,20 +242,32 @@ class Dynamics(NodeBase):
             self._record(*self.recorded)
 
     def _record(self, k: int, t_done: float) -> None:
-        # The torque split of the paper's Figs. 18-20 (three more RNEA passes).
-        P, W, tr = self.arm.P, self.ws.W, self.tr
+        tr = self.tr
         tr["tau_ct"][k] = self.tau
-        g = tr["tau_gravity"][k]
-        rnea_k(P, self.q, self.zero, self.zero, 1.0, W, g)
-        du = tr["tau_inertial"][k]
-        rnea_k(P, self.q, self.zero, self.u, 1.0, W, du)
-        du -= g
-        if self.scheme.law == "CT":
-            rnea_k(P, self.q, self.qd, self.zero, 0.0, W, tr["tau_coriolis"][k])
-        else:
-            tr["tau_coriolis"][k] = 0.0
+        x = self.split_in[k]
+        x[0], x[1], x[2] = self.q, self.qd, self.u
         tr["t_done_us"][k] = t_done
+
+    def _split(self) -> None:
+        """The torque split of the paper's Figs. 18-20, D^ u, h^ and g^ (three more RNEA passes a cycle),
+        for every cycle computed, from its recorded inputs: the same kernel on the same values as in the
+        cycle, so the same numbers, off the 2 ms path."""
+        P, W, tr, zero = self.arm.P, self.ws.W, self.tr, self.zero
+        ct = self.scheme.law == "CT"
+        q, qd, u = np.zeros(self.n), np.zeros(self.n), np.zeros(self.n)
+        for k in np.flatnonzero(np.isfinite(self.split_in[:, 0, 0])):
+            q[:], qd[:], u[:] = self.split_in[k]
+            g = tr["tau_gravity"][k]
+            rnea_k(P, q, zero, zero, 1.0, W, g)
+            du = tr["tau_inertial"][k]
+            rnea_k(P, q, zero, u, 1.0, W, du)
+            du -= g
+            if ct:
+                rnea_k(P, q, qd, zero, 0.0, W, tr["tau_coriolis"][k])
+            else:
+                tr["tau_coriolis"][k] = 0.0
 
     def traces(self) -> dict[str, np.ndarray]:
         self.flush()
+        self._split()
         return dict(self.tr)
