@@ -9,6 +9,8 @@ coprocessor then runs only once no joint controller is runnable, so it reads all
 joint states in one wake-up, and the plant reads all six DAC codes in one
 (measured-here.md: 2 context switches a cycle instead of 5). The bus tap, like a CAN
 analyser on the bus, is a separate process at the lowest priority, off the 2 ms path.
+A lockstep run maps these priorities, in the same order, into a band below every realtime
+one (`hil.stack.sched.fifo_priority`), so that it yields to a realtime run beside it.
 
 Each row also names its CPU lane. Pinned, a process wakes on the CPU whose caches still
 hold it from its last cycle instead of wherever the scheduler finds room: on this 2-vCPU

@@ -23,6 +23,23 @@ def wants_fifo(cfg: RunConfig, proc: Process) -> bool:
     return proc.priority > 0 and cfg.timing.sched_fifo is not False
 
 
+# The band of FIFO priorities a lockstep run uses: below every realtime node's (the plant's 40 is the lowest),
+# in the same order. Lockstep's results do not depend on its speed and a realtime run's deadlines do, so a
+# lockstep stack on the same machine (a test beside a test, an experiment's runs) yields to a realtime one.
+LOCKSTEP_BAND = (2, 39)
+REALTIME_LOWEST = 40
+
+
+def fifo_priority(cfg: RunConfig, proc: Process) -> int:
+    """The row's FIFO priority in realtime; in lockstep, the same order mapped into LOCKSTEP_BAND (the
+    tap, already below every node, keeps its own)."""
+    p = proc.priority
+    if cfg.run.mode == "realtime" or p < REALTIME_LOWEST:
+        return p
+    lo, hi = LOCKSTEP_BAND
+    return lo + (p - REALTIME_LOWEST) * (hi - lo) // (80 - REALTIME_LOWEST)
+
+
 def apply_scheduling(cfg: RunConfig, proc: Process) -> dict:
     """Set this process's scheduling; returns what it got, for the record."""
     if proc.nice:
@@ -33,12 +50,13 @@ def apply_scheduling(cfg: RunConfig, proc: Process) -> dict:
     got: dict = {"policy": "SCHED_OTHER", "nice": os.nice(0)}
     if not wants_fifo(cfg, proc):
         return got
+    prio = fifo_priority(cfg, proc)
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(proc.priority))
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
     except (OSError, AttributeError) as exc:
         got["fifo_refused"] = str(exc)
         return pin_cpu(cfg, proc, got, fifo=False)
-    return pin_cpu(cfg, proc, {"policy": "SCHED_FIFO", "priority": proc.priority}, fifo=True)
+    return pin_cpu(cfg, proc, {"policy": "SCHED_FIFO", "priority": prio}, fifo=True)
 
 
 def lane_cpu(lane: int | None) -> int | None:
