@@ -67,34 +67,17 @@ class Port:
         self.dropped = 0  # echoes, and frames that are not the stack's (error, remote, extended, short)
 
     def recv(self) -> Received:
-        """The next data frame with an 11-bit id: (can_id, payload, kernel receive time)."""
-        one = self._one
-        while True:
-            if one is not None:  # the common case, inline: one socket
-                try:
-                    raw, anc, _, addr = one.recvmsg(udp.CANFD_MTU, _ANCILLARY, _DONTWAIT)
-                except BlockingIOError:
-                    return None
-                if addr == self._own or len(raw) < 8:
-                    self.dropped += 1
-                    continue
-                # The one ancillary item these sockets ask for, SO_TIMESTAMPNS, read without a call.
-                if anc and anc[0][1] == _SO_TIMESTAMPNS:
-                    sec, nsec = _TIMESPEC.unpack(anc[0][2])
-                    ts = sec + nsec * 1e-9
-                else:
-                    ts = _stamp(anc)
-            else:
-                got = self.recv_raw()
-                if got is None:
-                    return None
-                raw, ts, _ = got
+        """The next data frame with an 11-bit id: (can_id, payload, kernel receive time). The 2 ms path
+        reads with `recv_all`; this is the same, one frame at a time."""
+        while (got := self.recv_raw()) is not None:
+            raw, ts, _ = got
             can_id, length = _HEADER.unpack_from(raw)
             if can_id & _FLAGS or length > len(raw) - 8:
                 self.dropped += 1
                 continue
             self.received += 1
             return can_id, raw[8 : 8 + length], ts
+        return None
 
     def recv_all(self) -> list[tuple[int, bytes, float]]:
         """Every data frame queued now, as `recv` gives them one at a time, in one list (one call a wake-up)."""

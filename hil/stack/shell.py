@@ -235,15 +235,10 @@ class Shell:
         node = self.node
         node.handled_at = now
         out = r[0](f, arrival)
-        if node.send_delay_s > 0.0:
-            delay, node.send_delay_s = node.send_delay_s, 0.0
-            if out and self.realtime:
-                self.pending.append((arrival + delay, out))
-                out = None
-        if out:
+        if node.send_delay_s > 0.0 or node.unflushed:
+            self._after(out, arrival)
+        elif out:
             self.send(out)
-        if node.unflushed:
-            node.flush()  # what the handler left for after its frames are out
 
     def _deliver(self, rx: tuple[int, bytes, float], routes: dict[int, Route], now: float,
                  woke: bool = True) -> None:
@@ -288,6 +283,12 @@ class Shell:
             out = gate.outbound(out)
             if gate.should_die():
                 self._die(out)
+        self._after(out, arrival)
+
+    def _after(self, out: list[Frame] | None, arrival: float) -> None:
+        """A handler's frames held for a modeled compute time (realtime), else sent; then the
+        bookkeeping it left for after its frames are out."""
+        node = self.node
         if node.send_delay_s > 0.0:
             delay, node.send_delay_s = node.send_delay_s, 0.0
             if out and self.realtime:
@@ -296,7 +297,7 @@ class Shell:
         if out:
             self.send(out)
         if node.unflushed:
-            node.flush()  # what the handler left for after its frames are out
+            node.flush()
 
     def _die(self, last: list[Frame]) -> None:
         """A lockstep crash (`crash`, `restart`): the node's last frames out, its record written (the

@@ -167,15 +167,7 @@ class BusTap:
                 else:
                     line(f"({ts:f}) {label} {fid:03X}#{data.hex().upper()}{eol}")
             if fid == run_control:
-                cmd = codec.unpack(fid, data).command
-                if cmd == COMMANDS["STOP"]:
-                    self.stopped[b] = True
-                    if b == "ctrl":
-                        self.cpu_at_stop = _cpu()
-                elif cmd == COMMANDS["START"] and b == "ctrl":
-                    self.cpu_at_start = _cpu()
-                    if self.started is not None:
-                        self.started.set()  # type: ignore[attr-defined]
+                self._run_command(b, data)
             if fid in after_stop and self.stopped[b]:
                 continue
             # The plant republishes its cycle-0 encoders while it waits: that is no cycle. The
@@ -183,11 +175,7 @@ class BusTap:
             if fid == marker and (b == "ctrl" or codec.unpack(fid, data).cycle > 0):
                 load.add_time(busy)
                 busy = 0.0
-                if self.opened[b]:
-                    load.end_cycle()
-                else:
-                    load.reset_cycle()  # boot traffic before the first cycle
-                    self.opened[b] = True
+                self._close_cycle(b)
             busy += t
         load.add_time(busy)
         if lines:
@@ -258,25 +246,33 @@ class BusTap:
                 load.add_time(t)
                 continue
             if fid == self.run_control_id:
-                cmd = self.codec.unpack(fid, data).command
-                if cmd == COMMANDS["STOP"]:
-                    self.stopped[b] = True
-                    if b == "ctrl":
-                        self.cpu_at_stop = _cpu()
-                elif cmd == COMMANDS["START"] and b == "ctrl":
-                    self.cpu_at_start = _cpu()
-                    if self.started is not None:
-                        self.started.set()  # type: ignore[attr-defined]
+                self._run_command(b, data)
             if self.stopped[b] and fid in self.after_stop:
                 continue
             if fid == self.marker[b] and (b == "ctrl" or self.codec.unpack(fid, data).cycle > 0):
-                if self.opened[b]:
-                    load.end_cycle()
-                else:
-                    load.reset_cycle()
-                    self.opened[b] = True
+                self._close_cycle(b)
             load.add_time(t)
         return n
+
+    def _run_command(self, b: str, data: bytes | bytearray) -> None:
+        """A RUN_CONTROL on bus b: START (the launcher's cue, and the run phase's CPU from here) or STOP."""
+        cmd = self.codec.unpack(self.run_control_id, data).command
+        if cmd == COMMANDS["STOP"]:
+            self.stopped[b] = True
+            if b == "ctrl":
+                self.cpu_at_stop = _cpu()
+        elif cmd == COMMANDS["START"] and b == "ctrl":
+            self.cpu_at_start = _cpu()
+            if self.started is not None:
+                self.started.set()  # type: ignore[attr-defined]
+
+    def _close_cycle(self, b: str) -> None:
+        """Bus b's first frame of a cycle: the cycle before it closes (boot traffic before the first is no cycle)."""
+        if self.opened[b]:
+            self.load[b].end_cycle()
+        else:
+            self.load[b].reset_cycle()
+            self.opened[b] = True
 
     def _absent(self, fid: int, data: bytes | bytearray) -> bool:
         if self.faults is None or fid not in self.faults.ids:
