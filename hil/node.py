@@ -101,6 +101,10 @@ class NodeBase:
     mailbox: frozenset[str] = frozenset()
     #: the frames on whose arrival the mailboxes are read (None: every frame that wakes the node).
     polls_on: frozenset[str] | None = None
+    #: of the mailbox frames, the ones whose own arrival time the node uses (a CAN controller's receive
+    #: timestamp; None: all). The others are handed the time the mailbox was read, which spares the shell
+    #: a timestamp and an address per frame (measured here: 16 against 9 us a frame, caches cold).
+    stamped: frozenset[str] | None = None
 
     def __init__(self, name: str, n_cycles: int, codec: Codec) -> None:
         self.name = name

@@ -62,6 +62,7 @@ class FrameInfo:
     bitrate_switch: bool
     signals: tuple[str, ...]
     cycle_ms: int | None
+    senders: tuple[str, ...] = ()  # the DBC's transmitters (node labels: SUPERVISOR, JOINT_1, ...)
 
 
 class _Field(NamedTuple):  # a tuple so the hot loops unpack it in one step
@@ -194,6 +195,7 @@ class Codec:
                 _brs(db, msg),
                 tuple(f.name for f in fields),
                 msg.cycle_time,
+                tuple(msg.senders),
             )
             crc = _crc_of(msg)
             # The checksum is filled in by pack: a node builds the frame without it.

@@ -26,6 +26,7 @@ from collections.abc import Callable
 import can
 
 from hil.bus import udp_loopback as udp
+from hil.bus.codec import FrameError
 
 _HEADER = struct.Struct("<IB")  # can_id, len: the start of both layouts
 _TIMESPEC = struct.Struct("@ll")
@@ -51,12 +52,13 @@ class Port:
     """
 
     def __init__(self, bus: can.BusABC, rx: tuple[socket.socket, ...], send: Callable[[bytes, int], None],
-                 own: tuple | None) -> None:
+                 own: tuple | None, sendto: tuple[Callable[[bytes, tuple], int], list[tuple]] | None = None) -> None:
         self.bus = bus
         self.rx = rx
         self._one = rx[0] if len(rx) == 1 else None
         self._batch: deque[tuple[bytes, float, int]] = deque()
         self._send = send
+        self._sendto = sendto  # udp groups: the socket's sendto and each id's group address
         self._own = own  # the source address of our own datagrams (udp), whose echoes are dropped
         # UDP sockets answer FIONREAD (the next datagram's length); SocketCAN's raw sockets need not.
         self._ask = fcntl.ioctl if own is not None and self._one is not None else None
@@ -169,6 +171,34 @@ class Port:
                 continue
             return raw, _stamp(anc), flags
 
+    def emitter(self, can_id: int, fd: bool, brs: bool, pack: Callable[[tuple], bytes],
+                refused: Callable[[FrameError], None]) -> Callable[[tuple], None]:
+        """A function that packs one frame of `can_id` (`pack`: the DBC's, raising FrameError, which goes to
+        `refused`) and sends it as `send` does, with everything it needs bound once: what a node sends every
+        cycle pays no lookups and one Python call."""
+        frame = _PACK_FD if fd else _PACK_CLASSIC
+        flags = (_FDF_BRS if brs else _FDF) if fd else 0
+        if self._sendto is not None:
+            sendto, dest = self._sendto[0], self._sendto[1][can_id]
+        else:
+            send = self._send
+
+            def sendto(raw: bytes, can_id: int) -> None:
+                send(raw, can_id)
+            dest = can_id
+
+        def emit(f: tuple) -> None:
+            try:
+                data = pack(f)
+            except FrameError as exc:
+                return refused(exc)
+            try:
+                sendto(frame(can_id, len(data), flags, 0, 0, data), dest)
+            except OSError as exc:
+                raise can.CanOperationError(f"send of id 0x{can_id:03X} failed: {exc}") from exc
+            self.sent += 1
+        return emit
+
     def send(self, can_id: int, data: bytes, fd: bool, brs: bool) -> None:
         if fd:
             frame = _PACK_FD(can_id, len(data), _FDF_BRS if brs else _FDF, 0, 0, data)
@@ -217,7 +247,8 @@ def port(bus: can.BusABC) -> Port | None:
         else:
             def send(frame: bytes, can_id: int) -> None:
                 tx.send(frame)
-        return Port(bus, socks, send, bus.source_address)
+        groups = (tx.sendto, bus._dests) if bus.filtering == "groups" else None
+        return Port(bus, socks, send, bus.source_address, groups)
     try:
         from can.interfaces.socketcan import SocketcanBus
     except ImportError:  # not Linux

@@ -89,6 +89,8 @@ class JointCtrl(NodeBase):
         wake = "SYNC" if self.realtime else "ENCODER" + sfx
         self.mailbox = frozenset({"SETPOINT" + sfx, "ENCODER" + sfx, "SYNC"} - {wake})
         self.polls_on = frozenset({wake})  # what waits there is needed with it only
+        # Only the wake-up's arrival time counts (SYNC's in realtime; lockstep judges on virtual time).
+        self.stamped = frozenset()
         self._State, self._Dac = codec.frame("JOINT_STATE" + sfx), codec.frame("DAC" + sfx)
         self.torque_id = codec.frame_id("TORQUE_CMD")
         # Built positionally on the 2 ms path (no keyword parsing), so the layout is checked once here.

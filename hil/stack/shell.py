@@ -96,10 +96,13 @@ class Shell:
         self.wake: dict[int, tuple[Reader, dict[int, Route]]] = {}  # fd -> (reader, id -> route)
         self.mailboxes: list[tuple[Reader, dict[int, Route]]] = []
         self.mailbox_buses: list[can.BusABC] = []
+        self.fused: dict[int, Callable[[], None]] = {}  # fd -> its fused reader (`_fused`)
+        self.fused_boxes: list[Callable[[], None]] | None = None
         self.writers: dict[str, Writer] = {}
         self.ports: dict[str, fastpath.Port] = {}
         # frame class -> how it is sent: its compiled packer, id, FD flags and the buses' writers
         self.tx: dict[type, tuple[Callable[[tuple], bytes], int, bool, bool, list[Writer]]] = {}
+        self.emit: dict[type, Callable[[Frame], None]] = {}  # frame class -> its emitter (`_route`)
         self.bad_frames = 0
         self.ignored = 0
         self.unsendable = 0
@@ -139,6 +142,8 @@ class Shell:
         # A node on both buses takes the run commands from the control bus only: the copy on the
         # wiring bus could overtake control-bus frames sent before it (a STOP ahead of the last SYNCs).
         run_control_bus = "ctrl" if "ctrl" in bs else bs[0]
+        wake_bus: dict[int, str] = {}
+        boxes: list[Callable[[], None] | None] = []
         for b in bs:
             settings = getattr(self.cfg.bus, b)
 
@@ -152,11 +157,16 @@ class Shell:
             recv, self.writers[b] = self._io(b, bus)
             if wake:
                 self.wake[bus.fileno()] = (recv, wake)
+                wake_bus[bus.fileno()] = b
             box = routes(mailbox)
             if box:
                 mbus = open_bus(settings, f"{b}-mailbox", accept_ids(box))
                 self.mailbox_buses.append(mbus)
                 self.mailboxes.append((self._io(f"{b}-mailbox", mbus)[0], box))
+                boxes.append(self._fused(f"{b}-mailbox", box, False, self._unstamped(box)))
+        # The fused reader of each socket where it serves (every mailbox, or none: their order is kept).
+        self.fused = {fd: d for fd, b in wake_bus.items() if (d := self._fused(b, self.wake[fd][1], True)) is not None}
+        self.fused_boxes = boxes if boxes and None not in boxes else None
 
     def _route_in(self, name: str) -> Route:
         return self.node.handlers[name], self.codec.fast_decoder(self.codec.frame_id(name))
@@ -190,29 +200,45 @@ class Shell:
 
     def _route(self, cls: type) -> tuple[Callable[[tuple], bytes], int, bool, bool, list[Writer]]:
         info = self.codec.info(cls.NAME)
-        writers = list(self.writers.values()) if cls.NAME in ALL_BUSES else (
-            [self.writers[info.bus]] if info.bus in self.writers else [])
-        r = self.tx[cls] = (self.codec.packer(cls), info.frame_id, info.is_fd, info.bitrate_switch, writers)
+        buses = list(self.writers) if cls.NAME in ALL_BUSES else ([info.bus] if info.bus in self.writers else [])
+        writers = [self.writers[b] for b in buses]
+        pack = self.codec.packer(cls)
+        r = self.tx[cls] = (pack, info.frame_id, info.is_fd, info.bitrate_switch, writers)
+        # A frame for one bus's fast path, without frame faults: packed and sent by one function of its own.
+        if self.faults is None and len(buses) == 1 and buses[0] in self.ports:
+            self.emit[cls] = self.ports[buses[0]].emitter(info.frame_id, info.is_fd, info.bitrate_switch, pack,
+                                                          self._unsendable)
         return r
 
+    def _unsendable(self, exc: FrameError) -> None:
+        # A value outside its DBC range (an arm gone unstable) is not sent, as a
+        # real node's range check would refuse it; it is counted and reported once.
+        self.unsendable += 1
+        if self.unsendable == 1:
+            print(f"hil node {self.role}: not sent: {exc}", file=sys.stderr)
+
     def send(self, frames: list[Frame]) -> None:
-        tx, faults = self.tx, self.faults
+        emit = self.emit
         for f in frames:
-            pack, can_id, fd, brs, writers = tx.get(type(f)) or self._route(type(f))
-            try:
-                data = pack(f)
-            except FrameError as exc:
-                # A value outside its DBC range (an arm gone unstable) is not sent, as a
-                # real node's range check would refuse it; it is counted and reported once.
-                self.unsendable += 1
-                if self.unsendable == 1:
-                    print(f"hil node {self.role}: not sent: {exc}", file=sys.stderr)
-                continue
-            if faults is not None and can_id in faults.ids:
-                faults.send(f, can_id, data, fd, brs, writers, self.realtime, time.monotonic())
-                continue
-            for w in writers:
-                w(can_id, data, fd, brs)
+            e = emit.get(f.__class__)
+            if e is not None:
+                e(f)
+            else:
+                self._send_one(f)
+
+    def _send_one(self, f: Frame) -> None:
+        """`send` for a frame without an emitter (`_route`): its first, one with frame faults, a run command."""
+        pack, can_id, fd, brs, writers = self.tx.get(type(f)) or self._route(type(f))
+        try:
+            data = pack(f)
+        except FrameError as exc:
+            return self._unsendable(exc)
+        faults = self.faults
+        if faults is not None and can_id in faults.ids:
+            faults.send(f, can_id, data, fd, brs, writers, self.realtime, time.monotonic())
+            return
+        for w in writers:
+            w(can_id, data, fd, brs)
 
     def _deliver_plain(self, rx: tuple[int, bytes, float], routes: dict[int, Route], now: float,
                        woke: bool = True) -> None:
@@ -310,10 +336,123 @@ class Shell:
         os.kill(os.getpid(), signal.SIGKILL)
 
     def _poll_mailboxes(self) -> None:
+        if self.fused_boxes is not None:
+            for drain in self.fused_boxes:
+                drain()
+            return
         monotonic, deliver = time.monotonic, self.deliver
         for recv, routes in self.mailboxes:
             for rx in recv():
                 deliver(rx, routes, monotonic(), False)
+
+    def _fused(self, name: str, routes: dict[int, Route], woke: bool, unstamped: bool = False
+               ) -> Callable[[], None] | None:
+        """One UDP socket's frames read and handed to the node in one loop: `recv_all` then
+        `_deliver_plain` for each frame, without the list between them and the call per frame. Every wake-up
+        runs this (each frame read costs about 35 ns a bytecode in the stack, three times what it costs warm).
+        None where the general path must serve: node or lockstep frame faults, several sockets, SocketCAN."""
+        port = self.ports.get(name)
+        if self.deliver != self._deliver_plain or port is None or port._one is None or port._ask is None:
+            return None
+        recvmsg, ioctl, fd, own, queued = port._one.recvmsg, port._ask, port._fd, port._own, port._queued
+        header, timespec = fastpath._HEADER.unpack_from, fastpath._TIMESPEC.unpack
+        mtu, anc_size, dontwait = fastpath.udp.CANFD_MTU, fastpath._ANCILLARY, fastpath._DONTWAIT
+        fionread, stamp_kind = fastpath._FIONREAD, fastpath._SO_TIMESTAMPNS
+        monotonic, offset, node, wakes = time.monotonic, self.wall_offset, self.node, self.wakes_us
+        poll_ids = self.poll_ids
+        poll_first = woke and bool(self.mailboxes)
+
+        def drain() -> None:
+            polled = not poll_first
+            while True:
+                try:
+                    raw, anc, _, addr = recvmsg(mtu, anc_size, dontwait)
+                except BlockingIOError:
+                    return
+                if addr != own and len(raw) >= 8:
+                    can_id, length = header(raw)
+                    if can_id & 0xE0000000 or length > len(raw) - 8:
+                        port.dropped += 1
+                    else:
+                        port.received += 1
+                        if not polled and (poll_ids is None or can_id in poll_ids):
+                            self._poll_mailboxes()  # what waited there arrived before the frame that woke us
+                            polled = True
+                        now = monotonic()
+                        r = routes.get(can_id)
+                        if r is None:
+                            self.ignored += 1
+                        elif (f := r[1](data := raw[8 : 8 + length])) is None:
+                            # Off the compiled decoder's common case: the general path decides.
+                            self._deliver((can_id, data, self._stamp(anc)), routes, now, woke)
+                        else:
+                            if anc and anc[0][1] == stamp_kind:
+                                sec, nsec = timespec(anc[0][2])
+                                arrival = sec + nsec * 1e-9 - offset
+                                if not now - 1.0 < arrival <= now:
+                                    arrival = now
+                            else:
+                                arrival = now
+                            if woke and self.in_run:
+                                wakes[self.n_wakes & (WAKE_RING - 1)] = (now - arrival) * 1e6
+                                self.n_wakes += 1
+                            node.handled_at = now
+                            out = r[0](f, arrival)
+                            if node.send_delay_s > 0.0 or node.unflushed:
+                                self._after(out, arrival)
+                            elif out:
+                                self.send(out)
+                else:
+                    port.dropped += 1
+                # The next datagram's length, 0 for none (cheaper than a read that raises BlockingIOError).
+                ioctl(fd, fionread, queued, True)
+                if not queued[0]:
+                    return
+
+        def read_box() -> None:
+            """A mailbox whose frames need no timestamp of their own and cannot be this node's echoes: read
+            with recv, which makes no address and no ancillary list. Each frame is handed the time it is read."""
+            recv = port._one.recv
+            while True:
+                try:
+                    raw = recv(mtu, dontwait)
+                except BlockingIOError:
+                    return
+                if len(raw) >= 8 and not (can_id := header(raw)[0]) & 0xE0000000 and (
+                        length := raw[4]) <= len(raw) - 8:
+                    port.received += 1
+                    now = monotonic()
+                    r = routes.get(can_id)
+                    if r is None:
+                        self.ignored += 1
+                    elif (f := r[1](data := raw[8 : 8 + length])) is None:
+                        self._deliver((can_id, data, 0.0), routes, now, False)
+                    else:
+                        node.handled_at = now
+                        out = r[0](f, now)
+                        if node.send_delay_s > 0.0 or node.unflushed:
+                            self._after(out, now)
+                        elif out:
+                            self.send(out)
+                else:
+                    port.dropped += 1
+                ioctl(fd, fionread, queued, True)
+                if not queued[0]:
+                    return
+        return read_box if unstamped else drain
+
+    def _unstamped(self, routes: dict[int, Route]) -> bool:
+        """Whether a mailbox's frames may be read without their timestamps and source address: the node
+        uses none of their arrival times (`NodeBase.stamped`), and by the DBC this node sends none of them
+        (so none can be its own echo)."""
+        stamped, label = self.node.stamped, self.node.label
+        names = [self.codec.name_of(i) for i in routes]
+        return stamped is not None and not any(
+            n in stamped or label in self.codec.info(n).senders for n in names)
+
+    @staticmethod
+    def _stamp(anc: list) -> float:
+        return fastpath._stamp(anc)
 
     def _drain(self, fd: int) -> None:
         recv, routes = self.wake[fd]
@@ -335,6 +474,7 @@ class Shell:
     def loop(self) -> int:
         node = self.node
         fds = list(self.wake)
+        drains = {fd: self.fused.get(fd) or (lambda fd=fd: self._drain(fd)) for fd in fds}
         while not node.done:
             due = node_due = node.next_timer()
             if self.pending:
@@ -348,7 +488,7 @@ class Shell:
                 if fds:
                     ready, _, _ = select.select(fds, (), (), wait)
                     for fd in ready:
-                        self._drain(fd)
+                        drains[fd]()
                 else:
                     time.sleep(wait)
                 if self.in_run:

@@ -107,6 +107,9 @@ class Supervisor(NodeBase):
         # Heartbeats, statistics and EMCY never wake it: they are read whenever it wakes (its
         # timers, or in lockstep the cycle's traffic), as a CAN controller's mailboxes would be.
         self.mailbox = frozenset(self.handlers)
+        # Timed by its own clock: what it reads is dated when it reads it (at most a period late, against
+        # heartbeat timeouts of tens of periods).
+        self.stamped = frozenset()
         if not self.realtime:
             # Lockstep: the cycle's traffic is the barrier. Under CT/RCT the TORQUE_CMD alone wakes
             # it: the coprocessor sent it after all six joint states, which were in by then.
