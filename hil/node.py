@@ -105,6 +105,11 @@ class NodeBase:
     #: timestamp; None: all). The others are handed the time the mailbox was read, which spares the shell
     #: a timestamp and an address per frame (measured here: 16 against 9 us a frame, caches cold).
     stamped: frozenset[str] | None = None
+    #: the frames that come several to a wake-up (the six joint states): after one of them the shell
+    #: asks its socket for the next before it sleeps again. After any other it goes back to `select`,
+    #: which reports the socket again if more is queued (a question fewer to the kernel when, as usual,
+    #: nothing is).
+    bursts: frozenset[str] = frozenset()
 
     def __init__(self, name: str, n_cycles: int, codec: Codec) -> None:
         self.name = name

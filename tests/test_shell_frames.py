@@ -9,6 +9,7 @@ emitters send exactly the DBC's bytes and refuse a value off its range as the ge
 
 from __future__ import annotations
 
+import select
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -64,6 +65,15 @@ def _received(listen: dict, sh: Shell, name: str) -> list[bytes]:
     return got
 
 
+def _serve(sh: Shell, fd: int) -> int:
+    """As the loop does: the socket's reader while select says it is readable; how many times."""
+    n = 0
+    while select.select([fd], (), (), 0)[0]:
+        sh.fused[fd]()
+        n += 1
+    return n
+
+
 def _wake_fd(sh: Shell, name: str) -> int:
     i = sh.codec.frame_id(name)
     return next(fd for fd, (_, routes) in sh.wake.items() if i in routes)
@@ -76,15 +86,29 @@ def test_readers_by_socket(rig: tuple) -> None:
     assert sh.fused_boxes is not None and [d.__name__ for d in sh.fused_boxes] == ["read_box", "read_box"]
 
 
-def test_coprocessor_sync_mailbox_keeps_its_timestamp(stack_runner: StackRunner, tmp_path: Path) -> None:
+def test_coprocessor_sync_mailbox_and_its_burst(stack_runner: StackRunner, tmp_path: Path) -> None:
     cfg = load_config(stack_runner.config({"run.mode": "realtime"}, tmp_path / "run"))
     sh = Shell("dynamics", cfg, None)
     sh.open()
+    bus = open_bus(cfg.bus.ctrl, "ctrl-driver", ACCEPT_NONE)
+    drv = {"ctrl": fastpath.port(bus)}
     try:
         # Its lateness runs from SYNC's arrival (NodeBase.stamped): the stamped reader, not read_box.
         assert sh.fused_boxes is not None and [d.__name__ for d in sh.fused_boxes] == ["drain"]
+        sh.node.state = "RUN"
+        sh.in_run = True
+        _tx(sh, drv, "SYNC", cycle=0)
+        for j in range(1, 7):
+            _tx(sh, drv, f"JOINT_STATE_J{j}", cycle=0, enc_count=0, qd_est=0.0, u=0.0)
+        time.sleep(0.01)
+        # The six joint states are a burst (NodeBase.bursts): one call of the reader takes them all.
+        (fd,) = sh.fused
+        sh.fused[fd]()
+        assert sh.ports["ctrl"].received == 6 and not select.select([fd], (), (), 0)[0]
+        assert sh.node.computed == 0  # and it computed the torques of cycle 0
     finally:
         sh.close()
+        bus.shutdown()
 
 
 def test_a_cycle_through_the_fused_path(rig: tuple) -> None:
@@ -128,7 +152,8 @@ def test_a_bad_crc_reaches_the_general_path(rig: tuple) -> None:
     _tx(sh, drv, "SYNC", raw=good)
     _tx(sh, drv, "TORQUE_CMD", raw=bytes(raw))
     time.sleep(0.002)
-    sh.fused[_wake_fd(sh, "SYNC")]()
+    # One frame a wake-up on this socket (the controller's frames are no burst): select reports the second.
+    assert _serve(sh, _wake_fd(sh, "SYNC")) == 2
     assert sh.bad_frames == 1 and sh.node.timing.bad_frames == 1
 
 

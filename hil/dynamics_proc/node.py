@@ -55,6 +55,7 @@ class Dynamics(NodeBase):
         # is in before any joint state of its cycle): it waits in a mailbox, so the joint states
         # alone wake the coprocessor.
         self.mailbox = frozenset({"SYNC"})
+        self.bursts = frozenset(self.names)
         self.stamped = frozenset({"SYNC"})  # its lateness runs from SYNC's arrival
         self._Torque = codec.frame("TORQUE_CMD")
         # Built positionally from the codes, so the layout is checked once here.

@@ -28,6 +28,7 @@ class PlantNode(NodeBase):
         self.names = [f"DAC_J{j}" for j in range(1, n + 1)]
         self.index = {nm: j for j, nm in enumerate(self.names)}
         self.handlers = {"RUN_CONTROL": self.on_run_control, **dict.fromkeys(self.names, self.on_dac)}
+        self.bursts = frozenset(self.names)
         self._Encoder = [codec.frame(f"ENCODER_J{j}") for j in range(1, n + 1)]
         self.have = [False] * n  # which DAC codes of `cycle` are in
         self.n_have = 0

@@ -361,6 +361,9 @@ class Shell:
         monotonic, offset, node, wakes = time.monotonic, self.wall_offset, self.node, self.wakes_us
         poll_ids = self.poll_ids
         poll_first = woke and bool(self.mailboxes)
+        # Mailboxes are read to the end; of a wake-up socket's frames, only the node's bursts.
+        bursts = frozenset(routes) if not woke else frozenset(
+            i for i in routes if self.codec.name_of(i) in self.node.bursts)
 
         def drain() -> None:
             polled = not poll_first
@@ -369,41 +372,43 @@ class Shell:
                     raw, anc, _, addr = recvmsg(mtu, anc_size, dontwait)
                 except BlockingIOError:
                     return
-                if addr != own and len(raw) >= 8:
-                    can_id, length = header(raw)
-                    if can_id & 0xE0000000 or length > len(raw) - 8:
-                        port.dropped += 1
-                    else:
-                        port.received += 1
-                        if not polled and (poll_ids is None or can_id in poll_ids):
-                            self._poll_mailboxes()  # what waited there arrived before the frame that woke us
-                            polled = True
-                        now = monotonic()
-                        r = routes.get(can_id)
-                        if r is None:
-                            self.ignored += 1
-                        elif (f := r[1](data := raw[8 : 8 + length])) is None:
-                            # Off the compiled decoder's common case: the general path decides.
-                            self._deliver((can_id, data, self._stamp(anc)), routes, now, woke)
-                        else:
-                            if anc and anc[0][1] == stamp_kind:
-                                sec, nsec = timespec(anc[0][2])
-                                arrival = sec + nsec * 1e-9 - offset
-                                if not now - 1.0 < arrival <= now:
-                                    arrival = now
-                            else:
-                                arrival = now
-                            if woke and self.in_run:
-                                wakes[self.n_wakes & (WAKE_RING - 1)] = (now - arrival) * 1e6
-                                self.n_wakes += 1
-                            node.handled_at = now
-                            out = r[0](f, arrival)
-                            if node.send_delay_s > 0.0 or node.unflushed:
-                                self._after(out, arrival)
-                            elif out:
-                                self.send(out)
-                else:
+                if addr == own or len(raw) < 8:
                     port.dropped += 1
+                    continue
+                can_id, length = header(raw)
+                if can_id & 0xE0000000 or length > len(raw) - 8:
+                    port.dropped += 1
+                    continue
+                port.received += 1
+                if not polled and (poll_ids is None or can_id in poll_ids):
+                    self._poll_mailboxes()  # what waited there arrived before the frame that woke us
+                    polled = True
+                now = monotonic()
+                r = routes.get(can_id)
+                if r is None:
+                    self.ignored += 1
+                elif (f := r[1](data := raw[8 : 8 + length])) is None:
+                    # Off the compiled decoder's common case: the general path decides.
+                    self._deliver((can_id, data, self._stamp(anc)), routes, now, woke)
+                else:
+                    if anc and anc[0][1] == stamp_kind:
+                        sec, nsec = timespec(anc[0][2])
+                        arrival = sec + nsec * 1e-9 - offset
+                        if not now - 1.0 < arrival <= now:
+                            arrival = now
+                    else:
+                        arrival = now
+                    if woke and self.in_run:
+                        wakes[self.n_wakes & (WAKE_RING - 1)] = (now - arrival) * 1e6
+                        self.n_wakes += 1
+                    node.handled_at = now
+                    out = r[0](f, arrival)
+                    if node.send_delay_s > 0.0 or node.unflushed:
+                        self._after(out, arrival)
+                    elif out:
+                        self.send(out)
+                if can_id not in bursts:
+                    return  # if more is queued, select says so
                 # The next datagram's length, 0 for none (cheaper than a read that raises BlockingIOError).
                 ioctl(fd, fionread, queued, True)
                 if not queued[0]:

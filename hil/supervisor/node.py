@@ -110,6 +110,7 @@ class Supervisor(NodeBase):
         # Timed by its own clock: what it reads is dated when it reads it (at most a period late, against
         # heartbeat timeouts of tens of periods).
         self.stamped = frozenset()
+        self.bursts = frozenset(self.state_names)  # lockstep: the joint states may wake it
         if not self.realtime:
             # Lockstep: the cycle's traffic is the barrier. Under CT/RCT the TORQUE_CMD alone wakes
             # it: the coprocessor sent it after all six joint states, which were in by then.
