@@ -480,28 +480,30 @@ class Shell:
         node = self.node
         fds = list(self.wake)
         drains = {fd: self.fused.get(fd) or (lambda fd=fd: self._drain(fd)) for fd in fds}
+        monotonic, wait_for = time.monotonic, select.select
         while not node.done:
             due = node_due = node.next_timer()
             if self.pending:
                 due = min(due, self.pending[0][0])
             if self.faults is not None:
                 due = min(due, self.faults.due)  # realtime: frames a delay fault holds
-            now = time.monotonic()
+            now = monotonic()
             wait = due - now - node.spin_s
             if wait > 0.0:
                 wait = min(wait, MAX_WAIT_S)
                 if fds:
-                    ready, _, _ = select.select(fds, (), (), wait)
+                    ready, _, _ = wait_for(fds, (), (), wait)
                     for fd in ready:
                         drains[fd]()
                 else:
                     time.sleep(wait)
                 if self.in_run:
                     self.wakeups_run += 1
-                self._track_state()
+                if (node.state == "RUN") is not self.in_run:
+                    self._track_state()
                 continue
             while now < due:  # within spin_s of a punctual timer
-                now = time.monotonic()
+                now = monotonic()
             if self.pending:
                 self._flush_pending(now)
             if self.faults is not None and self.faults.due <= now:
@@ -518,7 +520,8 @@ class Shell:
                     out = node.on_timer(now)
                 if out:
                     self.send(out)
-            self._track_state()
+            if (node.state == "RUN") is not self.in_run:
+                self._track_state()
         return node.exit_code
 
     def _track_state(self) -> None:
