@@ -77,6 +77,15 @@ def _rotation_k(P, q, W, i):
 @njit(cache=True, fastmath=False, boundscheck=False)
 def rnea_k(P, q, qd, qdd, gscale, W, out):
     """tau = D(q) qdd + h(q, qd) + gscale * g(q), written into `out`."""
+    for i in range(int(P[0])):
+        _rotation_k(P, q, W, i)
+    rnea_rotated_k(P, q, qd, qdd, gscale, W, out)
+
+
+@njit(cache=True, fastmath=False, boundscheck=False)
+def rnea_rotated_k(P, q, qd, qdd, gscale, W, out):
+    """`rnea_k` on the joint rotations W already holds for this q (`mass_matrix_k` leaves them there):
+    the forward dynamics' two passes at one q compute each sine and cosine once."""
     n = int(P[0])
     # Previous body's angular velocity, angular and linear acceleration, in its frame.
     pw0 = 0.0
@@ -94,7 +103,6 @@ def rnea_k(P, q, qd, qdd, gscale, W, out):
         kx = P[b + 12]
         ky = P[b + 13]
         kz = P[b + 14]
-        _rotation_k(P, q, W, i)
         R00 = W[w + 0]
         R01 = W[w + 1]
         R02 = W[w + 2]
@@ -357,7 +365,7 @@ def forward_dynamics_k(P, q, qd, tau, W, D, out):
     mass_matrix_k(P, q, W, D)
     for k in range(n):
         z[k] = 0.0
-    rnea_k(P, q, qd, z, 1.0, W, bias)
+    rnea_rotated_k(P, q, qd, z, 1.0, W, bias)
     for k in range(n):
         bias[k] = tau[k] - bias[k]
     cholesky_solve_k(D, bias, out)

@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from hil.arm.kernels import cholesky_solve_k, mass_matrix_k, rnea_k
+from hil.arm.kernels import cholesky_solve_k, mass_matrix_k, rnea_rotated_k
 
 # Rows of the per-joint parameter array.
 PB, PC, PEPS, PW, PZ, PLOCK = 0, 1, 2, 3, 4, 5
@@ -56,7 +56,7 @@ def _deriv(P, W, D, x, tau_cmd, prm, t_amp, dx, tau, rhs):
     for k in range(n):
         z[k] = 0.0
     bias = W[26 * n : 27 * n]
-    rnea_k(P, q, qd, z, 1.0, W, bias)
+    rnea_rotated_k(P, q, qd, z, 1.0, W, bias)  # on the rotations mass_matrix_k just computed
     for j in range(n):
         rhs[j] = tau[j] - bias[j]
         if prm[PLOCK, j] != 0.0:
