@@ -82,8 +82,9 @@ class BusTap:
         self.stopped = dict.fromkeys(BUSES, False)
         self.faults = _lockstep_frame_faults(cfg, codec)
         self.frames = dict.fromkeys(BUSES, 0)
-        # A plain data frame's bus time by its shape (datagram size, length, flags): a handful of shapes.
-        self._times: dict[str, dict[tuple[int, int, int], float]] = {b: {} for b in BUSES}
+        # Each id's plain data frames as last seen: (datagram size, length, flags) and, for that shape, its bus
+        # time and its candump line up to the payload. A frame of another shape goes the general path again.
+        self._known: dict[str, dict[int, tuple[int, int, int, float, str]]] = {b: {} for b in BUSES}
         self.opened = dict.fromkeys(BUSES, False)
         self.cpu_at_start: float | None = None
         self.polls_run = 0  # polls in the run phase (its wake-ups)
@@ -130,7 +131,7 @@ class BusTap:
         writer, load, label = self.writers[b], self.load[b], self.labels[b]
         codec, marker, run_control, after_stop = self.codec, self.marker[b], self.run_control_id, self.after_stop
         absent = self._absent if self.faults is not None else None
-        times = self._times[b]
+        known = self._known[b]
         lines: list[str] = []
         line = lines.append
         busy = 0.0  # this cycle's bus time so far, handed to `load` where a cycle closes
@@ -138,11 +139,10 @@ class BusTap:
         for raw, ts, rx_flags in got:
             n += 1
             fid, length, flags = _HEADER.unpack_from(raw)
-            shape = (len(raw), length, flags)
-            t = times.get(shape)
-            if t is None or fid & _PLAIN_FLAGS:
-                # Not a plain data frame, or a shape not seen yet: the general path (python-can's writer for
-                # anything that is not a plain data frame, exactly).
+            k = known.get(fid)
+            if k is None or k[0] != len(raw) or k[1] != length or k[2] != flags or fid & _PLAIN_FLAGS:
+                # Not a plain data frame, or an id not seen yet in this shape: the general path (python-can's
+                # writer for anything that is not a plain data frame, exactly).
                 if lines:
                     writer.file.write("".join(lines))
                     lines.clear()
@@ -151,6 +151,7 @@ class BusTap:
                     continue  # logged (or lost by a lockstep fault) and counted in full; no cycle bookkeeping
                 data = raw[8 : 8 + length]
             else:
+                t = k[3]
                 data = raw[8 : 8 + length]
                 if absent is not None and absent(fid, data):
                     continue  # lockstep: a lost frame's null message is no frame on the bus
@@ -161,11 +162,7 @@ class BusTap:
                 if ts < first:
                     ts = first
                 # Received, or (SocketCAN) sent from this host: python-can's is_rx, candump's R/T.
-                eol = " T\n" if rx_flags & _FROM_HERE else " R\n"
-                if len(raw) == udp.CANFD_MTU:
-                    line(f"({ts:f}) {label} {fid:03X}##{flags & udp._CANFD_BRS}{data.hex().upper()}{eol}")
-                else:
-                    line(f"({ts:f}) {label} {fid:03X}#{data.hex().upper()}{eol}")
+                line(f"({ts:f}){k[4]}{data.hex().upper()}{' T' if rx_flags & _FROM_HERE else ' R'}\n")
             if fid == run_control:
                 self._run_command(b, data)
             if fid in after_stop and self.stopped[b]:
@@ -219,11 +216,11 @@ class BusTap:
             first = writer.last_timestamp = ts or 0.0
         eol = " T\n" if rx_flags & _FROM_HERE else " R\n"
         ts = max(ts, first)
-        if fd:
-            writer.file.write(f"({ts:f}) {label} {fid:03X}##{1 if brs else 0}{data.hex().upper()}{eol}")
-        else:
-            writer.file.write(f"({ts:f}) {label} {fid:03X}#{data.hex().upper()}{eol}")
-        t = self._times[b][(size, length, flags)] = load.frame_time(length, fd, brs)
+        # The line up to the payload, which depends on the id and the frame's format only.
+        prefix = f" {label} {fid:03X}##{1 if brs else 0}" if fd else f" {label} {fid:03X}#"
+        writer.file.write(f"({ts:f}){prefix}{data.hex().upper()}{eol}")
+        t = load.frame_time(length, fd, brs)
+        self._known[b][fid] = (size, length, flags, t, prefix)
         return t
 
     def _drain_bus(self, b: str, most: int | None) -> int:
