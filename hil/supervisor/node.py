@@ -188,8 +188,9 @@ class Supervisor(NodeBase):
 
     def _release(self, k: int, now: float) -> list[Frame]:
         """SYNC of cycle k. The setpoints of k + 1 follow a cycle ahead: at once in lockstep;
-        in realtime at `SETPOINT_PHASE` of the period, after the torques, so that they do
-        not wake the joint controllers while those race the 1 ms deadline."""
+        in realtime at `SETPOINT_PHASE` of the period, after the torques, so that on the bus they do
+        not hold up the joint states and the torques racing the 1 ms deadline (they wait in the joint
+        controllers' mailboxes, so they wake no one)."""
         self.cycle = k
         # A Python list: the barrier's test on every frame is `all`, not a numpy reduction.
         self.seen = [False] * self.n + [not self.uses_dynamics]
