@@ -231,6 +231,22 @@ def test_every_scheme_runs_and_equals_reference(stack_runner, tmp_path: Path, sc
     assert len(of(ctrl, "SYNC")) == 101
 
 
+def test_single_group_filtering_equals_reference(stack_runner, tmp_path: Path) -> None:
+    """`filtering = "single"`: one multicast group a bus, so every node reads every frame on it, its own
+    echoes included, and has no mailbox. The shell's readers must drop the echoes, skip the frames the node
+    does not take, and still give the reference's traces bit for bit."""
+    out = tmp_path / "single"
+    over = {**STEP, "trajectory.step_duration_s": 0.2, "bus.ctrl.filtering": "single",
+            "bus.wiring.filtering": "single"}
+    rc, s = stack_runner(over, out)
+    assert rc == 0, _diag(out)
+    assert s["cycles"] == 101
+    assert_equals_reference(out)
+    joint = json.loads((out / "nodes" / "joint_1.json").read_text())
+    # It saw the other controllers' frames (and its own echoes) and let them go.
+    assert joint["bus"]["ctrl"]["fast_dropped"] > 0 and joint["bus"]["ctrl"]["fast_received"] > 2 * 101
+
+
 # -- 4. realtime -------------------------------------------------------------------------------------------
 
 def test_realtime_run_reports_deadlines(stack_runner, tmp_path: Path) -> None:
