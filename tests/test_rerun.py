@@ -95,7 +95,8 @@ def test_recording_equals_the_traces(t1_run: Path) -> None:
     rrd = out / session.RRD_FILE
     assert rrd.is_file() and not (out / session.PARTS_DIR / "live.rrd").exists()
     stdout = (out.parent / f"{out.name}.stdout.txt").read_text()
-    assert f"open it with: rerun {rrd}" in stdout.replace("\n", "")
+    # Compared without whitespace: the terminal may wrap the line at any space (the path's length varies).
+    assert f"openitwith:rerun{rrd}" in "".join(stdout.split())
     verify(rrd)
     s = json.loads((out / "summary.json").read_text())
     rec = s["rerun"]
@@ -378,7 +379,7 @@ def test_simulate_saves_the_same_entities(tmp_path: Path) -> None:
                           capture_output=True, text=True, env=ENV, cwd=str(ROOT), timeout=120)
     assert done.returncode == 0, done.stdout + done.stderr
     rrd = out / session.RRD_FILE
-    assert f"open it with: rerun {rrd}" in done.stdout.replace("\n", "")
+    assert f"openitwith:rerun{rrd}" in "".join(done.stdout.split())
     verify(rrd)
     scalars, _texts, (recordings, blueprints) = read_rrd(rrd)
     assert len(recordings) == 1 and len(blueprints) == 1
