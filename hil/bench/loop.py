@@ -716,7 +716,7 @@ def node_figures(run: StackRun | None) -> dict[str, dict]:
         "wake_lateness_us": _p2(tap.get("wake_lateness_us")),
         "exec_us": _p2(tap.get("exec_us")),
         "lateness_us": _p2(tap.get("lateness_us")),
-        "lateness_is": "the tap polls every 5 ms; no lateness recorded",
+        "lateness_is": "the tap polls every 10 ms; no lateness recorded",
         "cpu_run_s": tap.get("cpu_run_s"),
         "cpu_per_cycle_us": per_cycle(tap.get("cpu_run_s")),
         "wakeups_per_cycle": None if tap.get("polls_run") is None or not cycles else tap["polls_run"] / cycles,

@@ -54,7 +54,7 @@ class Process:
 PROCESSES: tuple[Process, ...] = (
     # First, so that it logs the stack's first frame. FIFO 1 in realtime: below every node, above
     # anything else on the machine, so that no other load can starve it into losing frames; it
-    # polls every 5 ms rather than being woken by each frame (see hil.stack.tap).
+    # polls every 10 ms rather than being woken by each frame (see hil.stack.tap).
     Process("bus_tap", "CAN analyser: candump logs and per-cycle bus load", 1, nice=10, kind="tap", cpu_lane=0),
     # The Rerun monitor (hil.stack.monitor): like the tap, below every node and polling every 20 ms;
     # started only when the run records (`--rerun` not off).

@@ -1,11 +1,11 @@
 """The bus tap: a CAN analyser on every bus, as its own low-priority process.
 
 It writes every frame to the candump logs DIR/ctrl.log and DIR/wiring.log, flushed
-after every 5 ms poll (so they survive a crash of any node, and one of the tap itself
+after every 10 ms poll (so they survive a crash of any node, and one of the tap itself
 loses at most its last poll), measures each bus's
 load in every 2 ms cycle, and tells the launcher when the supervisor's START went
 by. It is off the 2 ms path: no node waits for it, it runs at the lowest priority,
-and its sockets' 4 MiB buffers carry it over any stall.
+and its sockets' 64 MiB buffers carry it over any stall.
 
 It reads its buses' sockets directly (`hil.bus.fastpath`: SocketCAN's frame layout,
 several sockets merged by receive time) and writes a data frame's candump line itself,
@@ -43,7 +43,7 @@ from hil.node import COMMANDS
 BUS_LOAD_FILE = "bus_load.npz"
 TAP_FILE = "bus_tap.json"
 BUSES = ("ctrl", "wiring")
-POLL_S = 0.005
+POLL_S = 0.010  # 0.36 -> 0.18 polls a cycle: about 12 us of its CPU a cycle less (README, "Figures")
 BATCH = 256
 _HEADER = struct.Struct("<IBB")  # can_id, len, flags: the start of can_frame and canfd_frame
 _PLAIN_FLAGS = 0xE0000000  # EFF, RTR, ERR: a frame with none of them is logged by the fast path
@@ -67,7 +67,7 @@ class BusTap:
         self.ports = {b: fastpath.port(bus) for b, bus in self.buses.items()}
         self.labels = {b: fastpath.channel_label(bus, b) for b, bus in self.buses.items()}
         # Flushed after every poll: a crash of any node loses nothing, one of the tap itself at most
-        # the last 5 ms, and a frame costs no write(2) of its own.
+        # the last 10 ms, and a frame costs no write(2) of its own.
         self.writers = {b: open_log_writer(out / f"{b}.log", channel=b, line_buffered=False) for b in BUSES}
         self.load = {b: BusLoad(getattr(cfg.bus, b).bitrate, getattr(cfg.bus, b).data_bitrate, cfg.run.period_s)
                      for b in BUSES}
