@@ -349,8 +349,9 @@ class Shell:
                ) -> Callable[[], None] | None:
         """One UDP socket's frames read and handed to the node in one loop: `recv_all` then
         `_deliver_plain` for each frame, without the list between them and the call per frame. Every wake-up
-        runs this (each frame read costs about 35 ns a bytecode in the stack, three times what it costs warm).
-        None where the general path must serve: node or lockstep frame faults, several sockets, SocketCAN."""
+        runs this, and on this VM a wake-up runs with cold caches: each bytecode and system call on it costs
+        several times what it costs warm (README, "Figures"). None where the general path must serve: node
+        or lockstep frame faults, several sockets, SocketCAN."""
         port = self.ports.get(name)
         if self.deliver != self._deliver_plain or port is None or port._one is None or port._ask is None:
             return None
