@@ -126,8 +126,6 @@ class Shell:
         plan = node_plan(cfg, self.node.n_cycles)
         self.gate: Gate | None = Gate(plan, role, self.node) if plan.own(role) else None
         self.rejoin = rejoin
-        # How a received frame is handled: without node or lockstep frame faults, by the plain path.
-        self.deliver = self._deliver if self.gate is not None or self.absent is not None else self._deliver_plain
         if self.gate is not None and rejoin is not None:
             self.gate.kill_at = None  # the fresh process is not killed again
 
@@ -240,32 +238,6 @@ class Shell:
         for w in writers:
             w(can_id, data, fd, brs)
 
-    def _deliver_plain(self, rx: tuple[int, bytes, float], routes: dict[int, Route], now: float,
-                       woke: bool = True) -> None:
-        """`_deliver` for a node without node or frame faults in lockstep (no gate, nothing absent): the
-        common case, with only the steps it takes."""
-        can_id, data, stamp = rx
-        r = routes.get(can_id)
-        if r is None:
-            self.ignored += 1
-            return
-        f = r[1](data)
-        if f is None:
-            return self._deliver(rx, routes, now, woke)  # off the compiled decoder's common case
-        arrival = stamp - self.wall_offset
-        if not now - 1.0 < arrival <= now:
-            arrival = now
-        if woke and self.in_run:
-            self.wakes_us[self.n_wakes & (WAKE_RING - 1)] = (now - arrival) * 1e6
-            self.n_wakes += 1
-        node = self.node
-        node.handled_at = now
-        out = r[0](f, arrival)
-        if node.send_delay_s > 0.0 or node.unflushed:
-            self._after(out, arrival)
-        elif out:
-            self.send(out)
-
     def _deliver(self, rx: tuple[int, bytes, float], routes: dict[int, Route], now: float,
                  woke: bool = True) -> None:
         can_id, data, stamp = rx
@@ -290,15 +262,7 @@ class Shell:
         gate = self.gate
         if gate is not None and not gate.inbound(f):
             return  # away in this frame's cycle (by the plan): it never arrives
-        # When the frame reached this node's socket, on the monotonic clock: the kernel's receive
-        # timestamp (like a CAN controller's hardware timestamp), so deadlines are judged on
-        # arrival, not on when this process got the CPU to look.
-        arrival = stamp - self.wall_offset
-        if not now - 1.0 < arrival <= now:
-            arrival = now
-        if woke and self.in_run:
-            self.wakes_us[self.n_wakes & (WAKE_RING - 1)] = (now - arrival) * 1e6
-            self.n_wakes += 1
+        arrival = self._arrival(stamp, now, woke)
         node = self.node
         node.handled_at = now
         if self.absent is not None and self.absent(can_id, f):
@@ -310,6 +274,19 @@ class Shell:
             if gate.should_die():
                 self._die(out)
         self._after(out, arrival)
+
+    def _arrival(self, stamp: float, now: float, woke: bool) -> float:
+        """When the frame reached this node's socket, on the monotonic clock: the kernel's receive
+        timestamp (like a CAN controller's hardware timestamp), so deadlines are judged on arrival, not
+        on when this process got the CPU to look (`now` where there is none). A wake-up's frame also
+        goes into the wake-lateness record. The fused reader (`_fused`) does the same inline."""
+        arrival = stamp - self.wall_offset
+        if not now - 1.0 < arrival <= now:
+            arrival = now
+        if woke and self.in_run:
+            self.wakes_us[self.n_wakes & (WAKE_RING - 1)] = (now - arrival) * 1e6
+            self.n_wakes += 1
+        return arrival
 
     def _after(self, out: list[Frame] | None, arrival: float) -> None:
         """A handler's frames held for a modeled compute time (realtime), else sent; then the
@@ -340,20 +317,21 @@ class Shell:
             for drain in self.fused_boxes:
                 drain()
             return
-        monotonic, deliver = time.monotonic, self.deliver
+        monotonic, deliver = time.monotonic, self._deliver
         for recv, routes in self.mailboxes:
             for rx in recv():
                 deliver(rx, routes, monotonic(), False)
 
     def _fused(self, name: str, routes: dict[int, Route], woke: bool, unstamped: bool = False
                ) -> Callable[[], None] | None:
-        """One UDP socket's frames read and handed to the node in one loop: `recv_all` then
-        `_deliver_plain` for each frame, without the list between them and the call per frame. Every wake-up
+        """One UDP socket's frames read and handed to the node in one loop: `recv_all` then `_deliver`
+        for each frame, with only the steps a node without faults takes, and no list between them. Every wake-up
         runs this, and on this VM a wake-up runs with cold caches: each bytecode and system call on it costs
         several times what it costs warm (README, "Figures"). None where the general path must serve: node
         or lockstep frame faults, several sockets, SocketCAN."""
         port = self.ports.get(name)
-        if self.deliver != self._deliver_plain or port is None or port._one is None or port._ask is None:
+        if self.gate is not None or self.absent is not None or port is None or port._one is None or \
+                port._ask is None:
             return None
         recvmsg, ioctl, fd, own, queued = port._one.recvmsg, port._ask, port._fd, port._own, port._queued
         header, timespec = fastpath._HEADER.unpack_from, fastpath._TIMESPEC.unpack
@@ -390,8 +368,9 @@ class Shell:
                     self.ignored += 1
                 elif (f := r[1](data := raw[8 : 8 + length])) is None:
                     # Off the compiled decoder's common case: the general path decides.
-                    self._deliver((can_id, data, self._stamp(anc)), routes, now, woke)
+                    self._deliver((can_id, data, fastpath._stamp(anc)), routes, now, woke)
                 else:
+                    # `_arrival`, inlined: a call per frame is what this loop saves.
                     if anc and anc[0][1] == stamp_kind:
                         sec, nsec = timespec(anc[0][2])
                         arrival = sec + nsec * 1e-9 - offset
@@ -456,13 +435,9 @@ class Shell:
         return stamped is not None and not any(
             n in stamped or label in self.codec.info(n).senders for n in names)
 
-    @staticmethod
-    def _stamp(anc: list) -> float:
-        return fastpath._stamp(anc)
-
     def _drain(self, fd: int) -> None:
         recv, routes = self.wake[fd]
-        monotonic, deliver = time.monotonic, self.deliver
+        monotonic, deliver = time.monotonic, self._deliver
         polled = not self.mailboxes
         for rx in recv():
             if not polled and (self.poll_ids is None or rx[0] in self.poll_ids):
