@@ -165,3 +165,16 @@ def test_an_emitter_refuses_a_value_off_its_range(rig: tuple, capsys: pytest.Cap
     assert sh.unsendable == 2 and cls in sh.emit
     assert "not sent" in capsys.readouterr().err
     assert _received(listen, sh, "DAC_J1") == []
+
+
+def test_the_general_path_judges_on_the_kernel_time_stamp(rig: tuple) -> None:
+    # The general path (node faults, SocketCAN, several sockets) dates a frame as the fused reader does:
+    # by its receive time stamp, and a wake-up's frame goes into the wake-lateness record.
+    sh, _, _ = rig
+    codec, node = sh.codec, sh.node
+    fd = _wake_fd(sh, "SYNC")
+    now = time.monotonic()
+    stamp = now - 0.02 + sh.wall_offset  # arrived 20 ms ago, on the wall clock as the kernel gives it
+    sh._deliver((codec.frame_id("SYNC"), codec.pack(codec.frame("SYNC")(cycle=0)), stamp), sh.wake[fd][1], now)
+    assert node.sync_time == pytest.approx(now - 0.02, abs=1e-6) and node.handled_at == now
+    assert sh.n_wakes == 1 and sh.wakes_us[0] == pytest.approx(20_000.0, abs=1.0)
