@@ -260,3 +260,29 @@ def test_a_realtime_pause_that_outlasts_its_timeout_stops_the_run() -> None:
     _drive(sup, 0.0, 2.0, [p for p in sup.peers if p != "dynamics"])
     assert sup.finished and sup.state == "FAULT"
     assert [e["text"] for e in sup.events if e["kind"] == "run"][-1] == "stop: pause timed out"
+
+
+def _sleeper() -> None:
+    import time
+
+    time.sleep(60)
+
+
+def test_a_late_launcher_records_the_kill_before_the_restart(tmp_path: Path) -> None:
+    # A launcher woken past both the kill and the start (a loaded machine: CI saw it once) still records
+    # the planned death, then starts the row again; the old process is not left to the run's end.
+    from hil.stack.launcher import Stack
+
+    cfg = load_config(_cfg(tmp_path, '[[faults]]\nkind = "restart"\nnode = "joint_3"\nat_s = 0.1\ndelay_s = 0.05\n',
+                           run='mode = "realtime"'))
+    stack = Stack(cfg, tmp_path)
+    old = stack.ctx.Process(target=_sleeper, daemon=True)
+    old.start()
+    stack.procs["joint_3"] = old
+    stack.t_start = 0.0
+    started: list[tuple[str, int]] = []
+    stack.restart = lambda name, rejoin: started.append((name, len(stack.events)))  # type: ignore[method-assign]
+    stack._inject(0.2)
+    assert [e["text"] for e in stack.events] == ["joint_3: SIGKILL at 0.200 s",
+                                                  "joint_3 killed by its fault (exit status -9)"]
+    assert started == [("joint_3", 2)] and old.pid in stack.handled and not old.is_alive()

@@ -196,19 +196,11 @@ class Stack:
                     return EXIT_NODE_DIED, f"supervisor exited with status {rc}"
                 if proc.pid in self.handled or sup.exitcode is not None:
                     continue
-                if name in self.expected and rc == -signal.SIGKILL:
-                    self.handled.add(proc.pid)  # type: ignore[arg-type]
-                    self._planned_death(name, rc)
-                    continue
-                if rc != 0:
-                    if not self.started.is_set():
-                        return EXIT_START_FAILED, f"{name} died before the run started (exit status {rc}); " \
-                                                  f"see logs/{name}.log"
-                    self.handled.add(proc.pid)  # type: ignore[arg-type]
-                    if self.unplanned is None:
-                        # The supervisor's to handle first: the others reach their safe state, it stops the run.
-                        self.unplanned = (name, rc, now)
-                        self.event("node", f"{name} died (exit status {rc})", node=name, exit_status=rc)
+                planned = name in self.expected and rc == -signal.SIGKILL
+                if rc != 0 and not planned and not self.started.is_set():
+                    return EXIT_START_FAILED, f"{name} died before the run started (exit status {rc}); " \
+                                              f"see logs/{name}.log"
+                self._death(name, proc, now)
             # The backstop, where a loss is to stop the run (under "continue" or "pause" the supervisor decides).
             if self.unplanned is not None and self.cfg.safety.on_node_loss == "stop" and \
                     now - self.unplanned[2] > self.cfg.timing.heartbeat_timeout_s + GRACE_S:
@@ -228,6 +220,21 @@ class Stack:
                 # Only the living: an exited child's sentinel stays readable (a node done before the supervisor).
                 sentinels = [p.sentinel for n, p in self.procs.items() if n != "monitor" and p.exitcode is None]
                 multiprocessing.connection.wait(sentinels, timeout=timeout)
+
+    def _death(self, name: str, proc: multiprocessing.process.BaseProcess, now: float) -> None:
+        """A node process that has exited, seen once: the plan's doing, or a loss."""
+        rc = proc.exitcode
+        if rc is None or proc.pid in self.handled:
+            return
+        if name in self.expected and rc == -signal.SIGKILL:
+            self.handled.add(proc.pid)  # type: ignore[arg-type]
+            self._planned_death(name, rc)
+        elif rc != 0:
+            self.handled.add(proc.pid)  # type: ignore[arg-type]
+            if self.unplanned is None:
+                # The supervisor's to handle first: the others reach their safe state, it stops the run.
+                self.unplanned = (name, rc, now)
+                self.event("node", f"{name} died (exit status {rc})", node=name, exit_status=rc)
 
     def _planned_death(self, name: str, rc: int) -> None:
         """A node the fault plan killed: gone for good (`crash`), or started again (`restart`)."""
@@ -256,6 +263,10 @@ class Stack:
             if proc is None or (proc.exitcode is not None and action != "start"):
                 continue
             if action == "start":
+                # A launcher woken late (a loaded machine) finds the kill and the start due together, or
+                # the kill's death not yet seen: that death is recorded first, as it would have been.
+                proc.join(GRACE_S)
+                self._death(name, proc, time.monotonic())
                 self.restart(name, -1)
                 continue
             sig = {"kill": signal.SIGKILL, "stop": signal.SIGSTOP, "cont": signal.SIGCONT}[action]
