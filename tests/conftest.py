@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import itertools
 import json
 import os
 import signal
 import subprocess
 import sys
+import tempfile
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -51,6 +56,50 @@ def private_netns() -> bool:
 ROOT = Path(__file__).resolve().parents[1]
 HIL = ROOT / ".venv" / "bin" / "hil"
 STACK_TIMEOUT_S = 180.0
+
+
+# Realtime stacks run under SCHED_FIFO at the process table's priorities: two at once on this 2-core machine
+# preempt each other's nodes at equal priorities and both miss their deadlines (seen with pytest -n 2).
+# So at most one realtime stack runs on the machine at a time, whatever the xdist worker or pytest session;
+# lockstep stacks and other tests run beside it (FIFO puts them below it).
+REALTIME_LOCK = Path(tempfile.gettempdir()) / "hil-tests-realtime.lock"
+REALTIME_WAIT_S = 900.0
+
+
+@contextlib.contextmanager
+def realtime_slot() -> Iterator[int]:
+    """The machine's one realtime slot, held while the block runs: its lock's fd, which a child started
+    inside the block may inherit to hold the slot for as long as any process of its stack lives."""
+    fd = os.open(REALTIME_LOCK, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        until = time.monotonic() + REALTIME_WAIT_S
+        while True:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > until:
+                    pytest.fail(f"the realtime slot ({REALTIME_LOCK}) was held for {REALTIME_WAIT_S:g} s: a "
+                                "realtime stack (or one of its processes, orphaned) is still running")
+                time.sleep(0.05)
+        yield fd
+    finally:
+        os.close(fd)
+
+
+def is_realtime(args: list[str]) -> bool:
+    """Whether `hil ARGS` runs a realtime stack: `run` with `--mode realtime`, or a config that says so."""
+    if not args or args[0] != "run":
+        return False
+    if "--mode" in args:
+        return args[args.index("--mode") + 1] == "realtime"
+    from hil.config import load_config
+
+    config = next((a for a in args[1:] if not a.startswith("-")), None)
+    try:
+        return load_config(Path(config) if config else None).run.mode == "realtime"
+    except Exception:  # a bad config: the run itself will say so
+        return False
 
 
 def _hil_command() -> list[str]:
@@ -117,9 +166,15 @@ class StackRunner:
         return a
 
     def popen(self, args: list[str], **kw: object) -> subprocess.Popen:
-        """`hil ARGS` in its own process group, so a hung run can be taken down whole."""
-        return subprocess.Popen([*_hil_command(), *args], start_new_session=True, cwd=str(ROOT),
-                                **kw)  # type: ignore[arg-type]
+        """`hil ARGS` in its own process group, so a hung run can be taken down whole. A realtime run
+        waits for the machine's realtime slot and holds it until its last process is gone."""
+        if not is_realtime(args):
+            return subprocess.Popen([*_hil_command(), *args], start_new_session=True, cwd=str(ROOT),
+                                    **kw)  # type: ignore[arg-type]
+        with realtime_slot() as fd:
+            # The launcher and every node it forks inherit the lock: the slot is free once all have exited.
+            return subprocess.Popen([*_hil_command(), *args], start_new_session=True, cwd=str(ROOT),
+                                    pass_fds=(fd,), **kw)  # type: ignore[arg-type]
 
     def cli(self, args: list[str], timeout: float = STACK_TIMEOUT_S) -> subprocess.CompletedProcess:
         proc = self.popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

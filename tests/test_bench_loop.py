@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import realtime_slot
 from rich.console import Console
 
 from hil.bench import loop
@@ -328,8 +329,9 @@ def test_cpu_hog_is_killed_on_error() -> None:
 def test_bench_loop_json(tmp_path: Path, private_netns: bool) -> None:
     """`hil bench loop --json PATH` for real (about 25-35 s here): every figure present, none asserted."""
     path = tmp_path / "bench.json"
-    done = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "loop", "--json", str(path)],
-                          capture_output=True, text=True, timeout=240, check=False)
+    with realtime_slot() as fd:  # its realtime run alone on the machine, as a user runs the bench
+        done = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "loop", "--json", str(path)],
+                              capture_output=True, text=True, timeout=240, check=False, pass_fds=(fd,))
     assert done.returncode == 0, done.stdout + done.stderr
     doc = json.loads(path.read_text())
     cyclictest = doc["machine"].get("cyclictest") is not None
