@@ -107,8 +107,11 @@ def print_faults(s: dict, console: Console | None = None, max_events: int = 12) 
     # deadline misses alone are no news).
     if faults or any(e.get("kind") in ("fault", "limit") for e in events):
         for e in events[:max_events]:
+            # A launcher's event before it saw START (a loaded machine: the tap reads START late) has no
+            # wall time.
+            wall = e.get("wall_s")
             when = (f"cycle {e['cycle']:>5}" if e.get("cycle") is not None
-                    else f"wall {e.get('wall_s', 0.0):>6.2f} s")
+                    else f"wall {wall:>6.2f} s" if wall is not None else "wall      - s")
             con.print(f"  {when}  {e['kind']:<6} {e.get('text', '')}")
         if len(events) > max_events:
             con.print(f"  ... {len(events) - max_events} more events in summary.json")

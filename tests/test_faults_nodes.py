@@ -279,10 +279,13 @@ def test_a_late_launcher_records_the_kill_before_the_restart(tmp_path: Path) -> 
     old = stack.ctx.Process(target=_sleeper, daemon=True)
     old.start()
     stack.procs["joint_3"] = old
-    stack.t_start = 0.0
+    import time
+
+    stack.t_start = time.monotonic()
     started: list[tuple[str, int]] = []
     stack.restart = lambda name, rejoin: started.append((name, len(stack.events)))  # type: ignore[method-assign]
     stack._inject(0.2)
     assert [e["text"] for e in stack.events] == ["joint_3: SIGKILL at 0.200 s",
                                                   "joint_3 killed by its fault (exit status -9)"]
     assert started == [("joint_3", 2)] and old.pid in stack.handled and not old.is_alive()
+    assert all(0.0 <= e["wall_s"] < 5.0 for e in stack.launcher_events())  # timed from START

@@ -74,3 +74,15 @@ def test_bus_load_names_the_configured_period() -> None:
     s = synthetic_summary(False)
     s["period_s"] = 0.02
     assert "of the 20 ms cycle" in " ".join(render(s).split())
+
+
+def test_a_launcher_event_before_it_saw_start_prints_without_a_wall_time() -> None:
+    # A lockstep crash that the launcher saw before the tap's START reached it (a loaded machine):
+    # its event has wall_s None, and the summary still prints (it once raised TypeError there).
+    s = synthetic_summary(False)
+    s["events"] = [{"kind": "fault", "text": "joint_3 killed by its fault (exit status -9)", "wall_s": None,
+                    "by": "launcher"},
+                   {"kind": "fault", "text": "joint_3 restarted (pid 7)", "wall_s": 0.25, "by": "launcher"}]
+    lines = render(s).splitlines()
+    assert "  wall      - s  fault  joint_3 killed by its fault (exit status -9)" in lines
+    assert "  wall   0.25 s  fault  joint_3 restarted (pid 7)" in lines

@@ -163,8 +163,13 @@ class Stack:
                         raise StartError(f"{p.name} did not start listening; see logs/{p.name}.log")
 
     def event(self, kind: str, text: str, **extra: object) -> None:
-        t = None if self.t_start is None else time.monotonic() - self.t_start
-        self.events.append({"kind": kind, "text": text, "wall_s": t, "by": "launcher", **extra})
+        self.events.append({"kind": kind, "text": text, "wall_s": time.monotonic(), "by": "launcher", **extra})
+
+    def launcher_events(self) -> list[dict]:
+        """Its events, timed from the run's START as the launcher saw it (None: it never saw START). On a
+        loaded machine it may see a lockstep crash before the tap's START reaches it: a negative time."""
+        t0 = self.t_start
+        return [{**e, "wall_s": None if t0 is None else e["wall_s"] - t0} for e in self.events]
 
     def wait(self) -> tuple[int, str]:
         """Until the supervisor ends the run, or something fails. A node lost before the
@@ -428,7 +433,7 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
     if stack.replaced:
         summary["exit"]["replaced_exit_codes"] = stack.replaced  # the processes a restart replaced
     # The launcher's own record (faults it injected, nodes that died, rows started again).
-    summary["events"] = [*summary.get("events", []), *stack.events]
+    summary["events"] = [*summary.get("events", []), *stack.launcher_events()]
     # Complete: the run ended normally and every node's record is in.
     summary["complete"] = bool(summary.get("complete")) and rc == EXIT_OK and not any(
         n.get("missing") for n in [*summary["nodes"], summary["bus_tap"]])
