@@ -26,6 +26,9 @@ from hil.bus.codec import Codec
 Frame = Any  # an instance of Codec.frame(name): a named tuple with class attributes NAME, ID, BUS
 Handler = Callable[[Any, float], list]
 NEVER = float("inf")
+# A frame from its values in the DBC's order, as namedtuple's _make does, without keyword parsing: what a
+# node builds every cycle (its constructor checks the frame's fields once).
+new_frame = tuple.__new__
 IDLE_S = 0.02  # before and after the run: heartbeats (and the boot check) this often
 
 # Node ids on the bus (CANopen style: heartbeat 0x700 + id). The DBC uses them too.

@@ -29,7 +29,7 @@ from hil.faults.sensors import (
     EMCY_SATURATION,
     jump_limit_counts,
 )
-from hil.node import NEVER, STATES, Frame, NodeBase, unwrap16
+from hil.node import NEVER, STATES, Frame, NodeBase, new_frame, unwrap16
 
 EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE, EMCY_BAD_FRAME, EMCY_SYNC_LOST = (
     emcy.NONE, emcy.DEADLINE_MISS, emcy.SAFE_STATE, emcy.BAD_FRAME, emcy.SYNC_LOST)
@@ -37,7 +37,6 @@ EMCY_NONE, EMCY_DEADLINE_MISS, EMCY_SAFE_STATE, EMCY_BAD_FRAME, EMCY_SYNC_LOST =
 # (E2E CRC or range check), or a second one or one from an older cycle (the `cycle` counter check).
 RX_LOST, RX_INVALID, RX_STALE = 1, 2, 4
 MAILBOX_RETRY_S = 0.0002
-_new_tuple = tuple.__new__  # a frame from its values in the DBC's order, as namedtuple's _make does
 
 
 class JointCtrl(NodeBase):
@@ -347,7 +346,7 @@ class JointCtrl(NodeBase):
             tr = self.tr
             tr["enc"][k], tr["q"][k], tr["qd_est"][k], tr["u"][k] = self.enc, q, self.qd_est, self.u
         # The E2E CRC is 0 here: the codec seals it when the frame is packed.
-        out: list[Frame] = [_new_tuple(self._State, (k & 0xFFFF, self.enc, self.qd_est, self.u, 0))]
+        out: list[Frame] = [new_frame(self._State, (k & 0xFFFF, self.enc, self.qd_est, self.u, 0))]
         if check:
             out.append(self._encoder_fault(k, check))
         if self.safe:
@@ -409,7 +408,7 @@ class JointCtrl(NodeBase):
         self.last_done = k
         if 0 <= k < self.n_cycles:
             self.tr["code"][k] = code
-        return _new_tuple(self._Dac, (k & 0xFFFF, code))
+        return new_frame(self._Dac, (k & 0xFFFF, code))
 
     def _on_torque(self, f: Frame, now: float) -> list[Frame]:
         k = unwrap16(f.cycle, max(self.cycle, 0))

@@ -142,6 +142,14 @@ class Plant:
         physics.step_k(P, W, D, self.x, self.tau_cmd, self.prm, t_amp, h * (n_sub - d), n_sub - d, self.S)
         self._tau_prev[:] = self.tau_cmd
 
+    def encoders(self, cycle: int = 0) -> list[float]:
+        """Every joint's count as published for `cycle` (`encoder` of each, in one call where nothing
+        perturbs the readings)."""
+        if self.faults is not None or self.cfg.encoder_noise_counts > 0:
+            return [self.encoder(j, cycle) for j in range(self.n)]
+        quantize = self.cfg.encoder_quantization
+        return [encoder_count(q, cpr, quantize) for q, cpr in zip(self.x[: self.n].tolist(), self._cpr, strict=True)]
+
     def encoder(self, j: int, cycle: int = 0) -> float:
         """Joint j's count as published for `cycle`; its noise is a function of (seed, cycle, joint)."""
         q = float(self.x[j])

@@ -15,7 +15,7 @@ from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.faults.nodes import node_plan
 from hil.faults.sensors import EMCY_SATURATION, SAT_CLEAR_CYCLES, SensorFaults
-from hil.node import Frame, NodeBase, unwrap16
+from hil.node import Frame, NodeBase, new_frame, unwrap16
 from hil.plant.model import Plant
 
 
@@ -30,6 +30,9 @@ class PlantNode(NodeBase):
         self.handlers = {"RUN_CONTROL": self.on_run_control, **dict.fromkeys(self.names, self.on_dac)}
         self.bursts = frozenset(self.names)
         self._Encoder = [codec.frame(f"ENCODER_J{j}") for j in range(1, n + 1)]
+        # Built positionally every cycle (no keyword parsing), so the layout is checked once here.
+        if any(E._fields != ("cycle", "count") for E in self._Encoder):
+            raise ValueError(f"ENCODER in the DBC has signals {self._Encoder[0]._fields}, not (cycle, count)")
         self.have = [False] * n  # which DAC codes of `cycle` are in
         self.n_have = 0
         self.cycle = 0  # the cycle whose DAC codes are being collected
@@ -61,13 +64,11 @@ class PlantNode(NodeBase):
             self.plant.applied_torque_into(self.tr["tau_link"][k])
 
     def _encoders(self, k: int) -> list[Frame]:
-        out: list[Frame] = []
-        for j in range(self.n):
-            c = self.plant.encoder(j, k)
-            if k <= self.n_cycles:
-                self.tr["enc_true"][k, j] = c
-            out.append(self._Encoder[j](cycle=k & 0xFFFF, count=c))
-        return out
+        counts = self.plant.encoders(k)
+        if k <= self.n_cycles:
+            self.tr["enc_true"][k] = counts
+        c = k & 0xFFFF
+        return [new_frame(E, (c, count)) for E, count in zip(self._Encoder, counts, strict=True)]
 
     def boot(self) -> list[Frame]:
         # The encoders can be read at any time; publish them until the run starts.

@@ -24,10 +24,21 @@ from hil.config import RunConfig
 from hil.control.laws import parse_scheme
 from hil.faults.nodes import EMCY_NODE_BACK, EMCY_NODE_LOST, node_plan
 from hil.faults.sensors import EMCY_ENCODER_JUMP, EMCY_ENCODER_STUCK, EMCY_JOINT_LIMIT, EMCY_SATURATION
-from hil.node import COMMANDS, IDLE_S, NEVER, NODE_IDS, STATE_NAMES, STATES, Frame, NodeBase, dbc_label, unwrap16
+from hil.node import (
+    COMMANDS,
+    IDLE_S,
+    NEVER,
+    NODE_IDS,
+    STATE_NAMES,
+    STATES,
+    Frame,
+    NodeBase,
+    dbc_label,
+    new_frame,
+    unwrap16,
+)
 from hil.trajectory import Trajectory
 
-_new_tuple = tuple.__new__  # a frame from its values in the DBC's order, as namedtuple's _make does
 SETPOINT_PHASE = 0.6  # realtime: setpoints go out at 60 % of the period, after the torques
 START_DELAY_S = 0.02  # realtime: cycle 0 starts this long after START, once every node has it
 STATS_WAIT_S = 2.0  # after the run: how long to wait for every node's STATS before SHUTDOWN
@@ -184,7 +195,7 @@ class Supervisor(NodeBase):
             return []
         q, qd, qdd, c = self._q[k], self._qd[k], self._qdd[k], k & 0xFFFF
         # Built positionally (the layout is checked at start-up); the codec seals the checksum.
-        return [_new_tuple(sp, (c, q[j], qd[j], qdd[j], 0)) for j, sp in enumerate(self._Setpoint)]
+        return [new_frame(sp, (c, q[j], qd[j], qdd[j], 0)) for j, sp in enumerate(self._Setpoint)]
 
     def _release(self, k: int, now: float) -> list[Frame]:
         """SYNC of cycle k. The setpoints of k + 1 follow a cycle ahead: at once in lockstep;
