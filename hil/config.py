@@ -242,6 +242,13 @@ class TimingSection(_Strict):
     # better, lockstep runs faster (each cycle is a chain of wake-ups). "auto" (and true): where it is
     # permitted (root); the summary says whether it was held; false: never.
     idle_poll: bool | Literal["auto"] = "auto"
+    # Realtime: where the kernel has no cpuidle driver, PM QoS changes nothing (an idle CPU halts all the same,
+    # and on a VM each wake-up from a halt is most of a node's wake-up cost). Then one idle poller per CPU, a
+    # SCHED_IDLE process that spins from START to the run's end, keeps the CPUs out of halt as the kernel's
+    # polling would (any node preempts it at once; its CPU time is reported apart from the stack's, as the
+    # kernel's idle polling is). "auto": realtime, idle_poll on, and no cpuidle driver; true: realtime
+    # wherever; false: never. Lockstep has none (no gain measured).
+    idle_pollers: bool | Literal["auto"] = "auto"
     # Each process on its own CPU of the process table's layout (`hil.stack.processes`, `cpu_lane`), so that it
     # wakes where its caches still hold it. "auto": wherever SCHED_FIFO was granted and there are two CPUs or more
     # (under SCHED_OTHER a pinned process could not escape other load); true: also under SCHED_OTHER; false: never.

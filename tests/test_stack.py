@@ -25,7 +25,7 @@ from hil.config import SCHEMES, load_config
 from hil.control.laws import parse_scheme
 from hil.sim import trace
 from hil.sim.reference import simulate
-from hil.stack.launcher import PROC_TITLE
+from hil.stack.launcher import POLLER, PROC_TITLE
 
 pytestmark = pytest.mark.stack
 
@@ -327,7 +327,10 @@ def signal_joint_mid_run(stack_runner, tmp_path: Path, name: str, over: dict, jo
                          sig: signal.Signals) -> tuple[int, Path, dict]:
     """Start a realtime run, send `sig` to one joint controller once cycles are running, wait for the end."""
     out = tmp_path / name
-    config = stack_runner.config({**STEP, "trajectory.step_duration_s": 6.0, **over}, out)
+    # Idle pollers on whatever the machine's cpuidle driver (timing.idle_pollers "auto" has them only where
+    # there is none): they are looked at mid-run below, and must go with the stack.
+    config = stack_runner.config({**STEP, "trajectory.step_duration_s": 6.0, "timing.idle_pollers": True, **over},
+                                 out)
     with open(tmp_path / f"{name}.stdout.txt", "w") as log:
         proc = stack_runner.popen(stack_runner.args(config, out, mode="realtime"), stdout=log,
                                   stderr=subprocess.STDOUT)
@@ -338,11 +341,16 @@ def signal_joint_mid_run(stack_runner, tmp_path: Path, name: str, over: dict, jo
             want, until = {*NODES, "bus_tap"}, time.monotonic() + 5.0
             while True:
                 procs = shell_processes(out)
-                roles = {args[1]: pid for pid, args in procs.items()}
-                if set(roles) == want or time.monotonic() > until:
+                roles = {args[1]: pid for pid, args in procs.items() if args[1] != POLLER}
+                pollers = {pid: args for pid, args in procs.items() if args[1] == POLLER}
+                if (set(roles) == want and len(pollers) == len(os.sched_getaffinity(0))) or time.monotonic() > until:
                     break
                 time.sleep(0.1)
             assert set(roles) == want, procs
+            # One idle poller per CPU, pinned there, SCHED_IDLE: below every process of the machine.
+            assert sorted(int(args[2][3:]) for args in pollers.values()) == sorted(os.sched_getaffinity(0)), pollers
+            for pid, args in pollers.items():
+                assert os.sched_getscheduler(pid) == os.SCHED_IDLE and os.sched_getaffinity(pid) == {int(args[2][3:])}
             here = os.readlink("/proc/thread-self/ns/net")
             for pid in procs:  # the nodes run in this test's network namespace...
                 assert os.readlink(f"/proc/{pid}/ns/net") == here
@@ -420,6 +428,8 @@ def test_hung_joint_controller_faults_the_run(stack_runner, tmp_path: Path) -> N
         "safety.following_error_rad": [6.0] * 6}, "joint_2", signal.SIGSTOP)
     assert rc == 1, _diag(out)
     assert "fault" in s["exit"]["reason"]
+    pollers = s["idle_poll"]["pollers"]  # they spun from START to the run's end, and then went
+    assert pollers["cpus"] == sorted(os.sched_getaffinity(0)) and pollers["cpu_s"] > 0 and pollers["why"] is None
     faults = [e["text"] for e in s["events"] if e["kind"] == "fault"]
     assert faults and faults[0].startswith("joint_2: heartbeat lost"), s["events"][-12:]
     codes = s["exit"]["node_exit_codes"]

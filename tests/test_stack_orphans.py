@@ -17,6 +17,7 @@ from conftest import kill_group, run_diagnostics, wait_for_syncs
 from test_stack import NODES, STEP, decoded, of, shell_processes
 
 from hil.bus.log import read_log
+from hil.stack.launcher import POLLER
 
 pytestmark = pytest.mark.stack
 
@@ -24,13 +25,14 @@ pytestmark = pytest.mark.stack
 @pytest.mark.parametrize("mode", ["lockstep", "realtime"])
 def test_a_sigkilled_launcher_leaves_no_orphan(stack_runner, tmp_path: Path, mode: str) -> None:
     out = tmp_path / mode
-    config = stack_runner.config({**STEP, "trajectory.step_duration_s": 30.0}, out)
+    # Realtime with idle pollers (whatever the machine's cpuidle driver): they too must not outlive it.
+    config = stack_runner.config({**STEP, "trajectory.step_duration_s": 30.0, "timing.idle_pollers": True}, out)
     with open(tmp_path / f"{mode}.stdout.txt", "w") as log:
         proc = stack_runner.popen(stack_runner.args(config, out, mode=mode), stdout=log, stderr=subprocess.STDOUT)
         try:
             wait_for_syncs(proc, out, 20, time.monotonic() + 120)  # until the run is under way
             children = shell_processes(out)
-            assert {args[1] for args in children.values()} == {*NODES, "bus_tap"}
+            assert {args[1] for args in children.values()} == {*NODES, "bus_tap", *([POLLER] * (mode == "realtime"))}
             proc.send_signal(signal.SIGKILL)  # the launcher alone
             assert proc.wait(10) == -signal.SIGKILL
             t_give_up = time.monotonic() + 60

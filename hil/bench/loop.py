@@ -625,6 +625,10 @@ def stack_cpu_figure(run: StackRun | None, ncpu: int) -> Figure:
         return figure("stack_cpu_fraction", label, None, f"no figure ({why})", failed=run.failure)
     frac = cpu_s / (phase * ncpu)
     text = f"{_pc(frac, 1)} of {ncpu} CPUs ({cpu_s:.2f} CPU-s in {phase:.2f} s)"
+    pollers = (run.summary.get("idle_poll") or {}).get("pollers") or {}
+    if pollers.get("cpus"):
+        # Like the kernel's idle polling (PM QoS), not the stack's work: said beside it, not in it.
+        text += f"; idle pollers on CPUs {pollers['cpus']} spun {pollers.get('cpu_s') or 0.0:.2f} CPU-s apart from it"
     return figure("stack_cpu_fraction", label, frac, text, failed=run.failure)
 
 

@@ -53,6 +53,7 @@ WAIT_POLL_S = 0.02  # before START: how often the launcher looks for START and d
 WAIT_IDLE_S = 1.0  # in the run: it sleeps until a child exits, at most this long
 _PR_SET_PDEATHSIG = 1
 PROC_TITLE = "hil-node"
+POLLER = "idle_poller"  # the title's role word of an idle poller (not a row of the process table)
 
 __all__ = ["BUS_LOAD_FILE", "EXIT_INTERRUPTED", "EXIT_NODE_DIED", "EXIT_OK", "EXIT_START_FAILED", "run_stack"]
 
@@ -108,6 +109,29 @@ def _child(proc: Process, cfg: RunConfig, out: Path, started: object, ready: obj
     sys.exit(rc)
 
 
+def _idle_poller(cpu: int, go: object, launcher: int, out: Path) -> None:
+    """One CPU kept out of halt for the run phase (`timing.idle_pollers`): pinned, SCHED_IDLE (any other
+    process preempts it at once), spinning from START until the launcher ends it."""
+    _die_with_parent(launcher)
+    setproctitle.setproctitle(f"{PROC_TITLE} {POLLER} cpu{cpu} --out {out}")
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    os.sched_setaffinity(0, {cpu})
+    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    go.wait()  # type: ignore[attr-defined]
+    while True:
+        pass
+
+
+def _proc_cpu_s(pid: int | None) -> float:
+    """A live process's CPU seconds so far (user + system), from /proc; 0 where it cannot be read."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return 0.0
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def _warm(cfg: RunConfig) -> None:
     """Load the compiled kernels and the DBC here, once, so that every fork has them."""
     from hil.bus.codec import default_codec
@@ -128,6 +152,7 @@ class Stack:
         self.started = self.ctx.Event()
         self.t_start: float | None = None
         self.skip: set[str] = set()  # rows of the process table not started (the monitor when not recording)
+        self.pollers: list[multiprocessing.process.BaseProcess] = []  # timing.idle_pollers, for the run phase
         # Node faults: the plan, what the launcher does on the wall clock (realtime), what it did.
         from hil.faults.nodes import node_plan
         from hil.sim.build import load_run
@@ -161,6 +186,28 @@ class Stack:
                 while not ready.wait(0.01):
                     if child.exitcode is not None or time.monotonic() > t_give_up:
                         raise StartError(f"{p.name} did not start listening; see logs/{p.name}.log")
+
+    def start_pollers(self, cpus: list[int]) -> None:
+        """An idle poller on each of `cpus`, waiting for START (the start-up is not slowed by them)."""
+        for cpu in cpus:
+            p = self.ctx.Process(target=_idle_poller, name=f"{POLLER}_{cpu}", daemon=False,
+                                 args=(cpu, self.started, os.getpid(), self.out))
+            p.start()
+            self.pollers.append(p)
+
+    def stop_pollers(self) -> float:
+        """End the idle pollers (once the run is over, before the nodes' shutdown): their CPU seconds."""
+        cpu_s = 0.0
+        for p in self.pollers:
+            cpu_s += _proc_cpu_s(p.pid)
+            try:
+                os.kill(p.pid, signal.SIGKILL)  # type: ignore[arg-type]
+            except ProcessLookupError:
+                pass
+        for p in self.pollers:
+            p.join(GRACE_S)
+        self.pollers = []
+        return cpu_s
 
     def event(self, kind: str, text: str, **extra: object) -> None:
         self.events.append({"kind": kind, "text": text, "wall_s": time.monotonic(), "by": "launcher", **extra})
@@ -399,7 +446,7 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
     stack = Stack(cfg, out, con)
     from hil.stack.sched import IdlePoll
 
-    idle = IdlePoll(cfg)  # idle CPUs poll for the run (timing.idle_poll)
+    idle = IdlePoll(cfg)  # idle CPUs poll for the run (timing.idle_poll, timing.idle_pollers)
     if viz.plan is None:
         stack.skip.add("monitor")
     con.print(f"hil run: {cfg.run.scheme} on {cfg.run.trajectory}, {cfg.run.mode}, "
@@ -408,6 +455,7 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
     try:
         try:
             stack.start()
+            stack.start_pollers(idle.poller_cpus)
         except StartError as exc:
             rc, why = EXIT_START_FAILED, str(exc)
         else:
@@ -418,6 +466,7 @@ def run_stack(cfg: RunConfig, out: Path, config_path: str | None = None, rerun: 
         rc, why = EXIT_INTERRUPTED, "interrupted"
     finally:
         t_end = time.monotonic()
+        idle.pollers_cpu_s = stack.stop_pollers()
         codes = stack.reap()
         idle.close()
     pids = {n: p.pid for n, p in stack.procs.items() if p.pid is not None}

@@ -87,6 +87,31 @@ def pin_cpu(cfg: RunConfig, proc: Process, got: dict, fifo: bool) -> dict:
 
 
 DMA_LATENCY = "/dev/cpu_dma_latency"
+CPUIDLE_DRIVER = "/sys/devices/system/cpu/cpuidle/current_driver"
+
+
+def cpuidle_driver(path: str = CPUIDLE_DRIVER) -> str | None:
+    """The kernel's cpuidle driver ("none" or None: there is none, and idle CPUs simply halt)."""
+    try:
+        with open(path) as f:
+            return f.read().strip() or None
+    except OSError:
+        return None
+
+
+def idle_poller_cpus(cfg: RunConfig, driver: str | None, cpus: set[int]) -> tuple[list[int], str | None]:
+    """The CPUs that get an idle poller for a run (`timing.idle_pollers`), and why none where none do."""
+    want = cfg.timing.idle_pollers
+    if want is False:
+        return [], "timing.idle_pollers = false"
+    if cfg.run.mode != "realtime":
+        return [], "lockstep"
+    if want == "auto":
+        if cfg.timing.idle_poll is False:
+            return [], "timing.idle_poll = false"
+        if driver not in (None, "none"):
+            return [], f"cpuidle driver {driver}: the PM QoS request keeps idle CPUs polling"
+    return sorted(cpus), None
 
 
 class IdlePoll:
@@ -96,10 +121,16 @@ class IdlePoll:
     difference is most of a wake-up's cost, measured-here.md). Realtime holds its deadlines better; a
     lockstep cycle, a chain of a dozen wake-ups, runs faster. The request ends with the launcher."""
 
-    def __init__(self, cfg: RunConfig, path: str = DMA_LATENCY) -> None:
+    def __init__(self, cfg: RunConfig, path: str = DMA_LATENCY, driver_path: str = CPUIDLE_DRIVER) -> None:
         self.fd: int | None = None
         self.record: dict = {"requested": cfg.timing.idle_poll is not False,
                              "held": False, "why": None}
+        # Where PM QoS cannot keep the CPUs polling (no cpuidle driver), the launcher's idle pollers do.
+        driver = cpuidle_driver(driver_path)
+        self.poller_cpus, why = idle_poller_cpus(cfg, driver, os.sched_getaffinity(0))
+        self.pollers_cpu_s = 0.0
+        self.record["cpuidle_driver"] = driver
+        self.record["pollers"] = {"cpus": self.poller_cpus, "why": why, "cpu_s": None}
         if not self.record["requested"]:
             self.record["why"] = "timing.idle_poll = false"
             return
@@ -116,3 +147,5 @@ class IdlePoll:
         if self.fd is not None:
             os.close(self.fd)
             self.fd = None
+        if self.poller_cpus:
+            self.record["pollers"]["cpu_s"] = self.pollers_cpu_s
