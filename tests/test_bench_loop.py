@@ -213,6 +213,17 @@ def test_missing_cpu_figure_named() -> None:
     assert f.value is None and "bus_tap.cpu_run_s" in f.text
 
 
+def test_idle_pollers_are_said_beside_the_stacks_cpu_not_in_it() -> None:
+    rt = canned_run()
+    plain = evaluate(rt, cyc=canned_cyclictest())["stack_cpu_fraction"]
+    assert "idle pollers" not in plain.text and "pollers" not in loop._exit_text(rt)
+    rt.summary["idle_poll"] = {"pollers": {"cpus": [0, 1], "why": None, "cpu_s": 4.25}}
+    f = evaluate(rt, cyc=canned_cyclictest())["stack_cpu_fraction"]
+    assert f.value == plain.value == pytest.approx(0.4)  # their spinning is not the stack's work
+    assert f.text.endswith("; idle pollers on CPUs [0, 1] spun 4.25 CPU-s apart from it")
+    assert "(the stack included, and the idle pollers' spinning)" in loop._exit_text(rt)
+
+
 def test_loaded_figures_have_no_target() -> None:
     lo = canned_run()
     lo.summary["deadline"]["miss_rate"] = 0.5

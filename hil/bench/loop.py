@@ -823,7 +823,9 @@ def _exit_text(run: StackRun) -> str:
     why = run.failure
     base = f"exit {run.rc}: {ex.get('reason', '-')}; wall {run.wall_s:.1f} s"
     if run.busy is not None:
-        base += f"; all CPUs {_pc(run.busy)} busy during it (the stack included)"
+        pollers = ((run.summary.get("idle_poll") or {}).get("pollers") or {}).get("cpus")
+        base += f"; all CPUs {_pc(run.busy)} busy during it (the stack included" + (
+            ", and the idle pollers' spinning)" if pollers else ")")
     return base + (f"; NOT COMPLETE: {why}" if why else "") + f"; {run.out}"
 
 
