@@ -116,8 +116,11 @@ def _idle_poller(cpu: int, go: object, launcher: int, out: Path) -> None:
     setproctitle.setproctitle(f"{PROC_TITLE} {POLLER} cpu{cpu} --out {out}")
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    os.sched_setaffinity(0, {cpu})
-    os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    try:
+        os.sched_setaffinity(0, {cpu})
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except OSError:
+        os._exit(0)  # a poller that is not below everything must not spin
     go.wait()  # type: ignore[attr-defined]
     while True:
         pass
