@@ -20,6 +20,10 @@ CPUs serve the cycle's two bursts (SYNC, then TORQUE_CMD) in parallel; the super
 whose SYNC starts the burst, shares its lane with the plant, which runs last, and the
 coprocessor shares the other with the tap, which polls.
 
+Not rows of the table: the idle pollers, one per CPU in realtime where the kernel cannot keep an
+idle CPU polling (`timing.idle_pollers`, README "Idle pollers, where the kernel cannot poll"). They
+emulate nothing; like the PM QoS request they stand in for, they belong to the machine, not the stack.
+
 The launcher forks every row from one process that has imported hil and loaded the
 compiled kernels (a fork server), so nine interpreters do not import numpy, numba,
 pydantic and cantools nine times over. `hil node ROLE` starts a row on its own
