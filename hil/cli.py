@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -93,7 +94,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     from hil.stack.launcher import run_stack
 
     cfg = _config(args)
-    return run_stack(cfg, Path(args.out), config_path=args.config, rerun=args.rerun)
+    rc = run_stack(cfg, Path(args.out), config_path=args.config, rerun=args.rerun)
+    global _leave_at_once
+    _leave_at_once = True  # everything is written and closed, and every child is gone: see `entry`
+    return rc
 
 
 def cmd_node(args: argparse.Namespace) -> int:
@@ -194,5 +198,20 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
+_leave_at_once = False
+
+
+def entry() -> None:
+    """The `hil` command. A finished `hil run` leaves without the interpreter's teardown: with numpy,
+    numba and the rest loaded, the teardown alone took 0.15 s, a twentieth of a whole T1 run, and it has
+    nothing left to do (the run folder is written and closed, the children reaped)."""
+    rc = main()
+    if _leave_at_once:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(rc)
+    sys.exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
