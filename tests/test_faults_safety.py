@@ -69,3 +69,41 @@ def test_a_following_error_past_its_limit_stops_the_run(tmp_path: Path) -> None:
     assert ran == first + 1  # the supervisor stopped in that very cycle: nothing after it was released
     events = [e["text"] for e in tr.summary()["events"] if e["kind"] == "fault"]
     assert len(events) == 1 and events[0].startswith("joint_2: following error") and f"cycle {first}" in events[0]
+
+
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_following_error_stops_lockstep_at_the_end_of_its_cycle_and_realtime_at_once(mode: str) -> None:
+    # Lockstep: the STOP waits until the cycle's traffic is in, so the joint controllers have the cycle's
+    # torques before it, whichever of the coprocessor and the supervisor sends first (a stack under load
+    # once stopped a cycle's DAC codes short of the reference's). Realtime: at once.
+    from test_mutation_holes import config, feed, names, node, ready
+
+    from hil.arm.drive import encoder_count
+    from hil.supervisor.node import STOP_FOLLOWING
+
+    sup = node("supervisor", config(mode=mode, safety={"following_error_rad": [0.01] * 6}))
+    ready(sup, 0.0)
+    sup.idle(1.0)
+    if mode == "realtime":
+        sup.on_cycle_timer(sup.t0)  # SYNC(0)
+    assert sup.state == "RUN" and sup.cycle == 0
+
+    def state(j: int, off: float) -> list:
+        count = encoder_count(sup._q[0][j - 1] + off, sup.cpr[j - 1])
+        return feed(sup, f"JOINT_STATE_J{j}", 1.01, cycle=0, enc_count=count, qd_est=0.0, u=0.0, crc=0)
+
+    out = state(2, 0.5)  # half a radian off: past its 0.01 rad
+    faults = [e["text"] for e in sup.events if e["kind"] == "fault"]
+    assert len(faults) == 1 and faults[0].startswith("joint_2: following error")
+    if mode == "realtime":
+        assert names(out) == ["RUN_CONTROL"] and sup.finished and sup.stopped[0] == STOP_FOLLOWING
+        return
+    assert out == [] and not sup.finished  # the cycle's other states and its torques still to come
+    assert state(3, 0.5) == []  # a second joint past its limit in the same cycle: the same stop
+    for j in (1, 4, 5, 6):
+        assert state(j, 0.0) == []
+    assert len([e for e in sup.events if e["kind"] == "fault"]) == 1
+    torque = dict.fromkeys(sup.codec.frame("TORQUE_CMD")._fields, 0)
+    out = feed(sup, "TORQUE_CMD", 1.012, **torque)  # the cycle is complete: now the STOP, in cycle 0
+    assert names(out) == ["RUN_CONTROL"] and sup.finished and sup.cycle == 0 and sup.stopped[0] == STOP_FOLLOWING
+    assert [e["text"] for e in sup.events if e["kind"] == "run"][-1] == "stop: joint_2 following error"

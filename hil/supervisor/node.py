@@ -81,7 +81,7 @@ class Supervisor(NodeBase):
         self.stats_in: dict[str, dict[str, float]] = {}
         self.events: list[dict] = []
         self.failure: str | None = None
-        self.estop: tuple[int, str] | None = None  # lockstep: (the cycle to stop after, why)
+        self.estop: tuple[int, str, int] | None = None  # lockstep: (the cycle to stop after, why, its STOP_ code)
         # Node loss (docs/faults.md): the plan of node faults, what to do on a loss, who is lost.
         self.plan = node_plan(cfg, traj.n_steps)
         self.policy = cfg.safety.on_node_loss
@@ -374,23 +374,41 @@ class Supervisor(NodeBase):
         if self.state != "RUN" or self.finished:
             return []
         j = self.state_names.get(f.NAME)
+        out: list[Frame] = []
         if j is not None:
             k = unwrap16(f.cycle, max(self.cycle, 0))
-            if 0 <= k < self.n_cycles:
+            if 0 <= k < self.n_cycles and not self._check_stop_due(k):
                 q = encoder_angle(float(f.enc_count), self.cpr[j])
                 e = self._q[k][j] - q
                 if abs(e) > self.e_max[j]:
                     self.event(now, "fault", f"joint_{j + 1}: following error {e:+.4f} rad at cycle {k} "
                                              f"(limit {self.e_max[j]:g} rad): e-stop")
-                    return self.stop(now, reason=f"joint_{j + 1} following error", code=STOP_FOLLOWING)
-                if not self.q_stop_lo[j] <= q <= self.q_stop_hi[j]:
-                    return self._limit_stop(now, j, k, q)
+                    out = self._estop(now, k, f"joint_{j + 1} following error", STOP_FOLLOWING)
+                elif not self.q_stop_lo[j] <= q <= self.q_stop_hi[j]:
+                    out = self._limit_stop(now, j, k, q)
+                if self.finished:
+                    return out
             if self.realtime:
-                return []
+                return out
         if unwrap16(f.cycle, max(self.cycle, 0)) != self.cycle:
-            return []
+            return out
         self.seen[self.n if j is None else j] = True
-        return self._barrier(now)
+        return out + self._barrier(now)
+
+    def _estop(self, now: float, k: int, reason: str, code: int) -> list[Frame]:
+        """An e-stop that a check found in cycle k. Realtime: at once. Lockstep: at the end of cycle k, once
+        its traffic is in. The joint controllers then have the cycle's torques before the STOP, whichever of
+        the coprocessor and this process sends first, so the stack stops where the reference does. A check's
+        stop takes the place of a safe state's due in the same cycle, as it would have had it stopped at once."""
+        if self.realtime:
+            return self.stop(now, reason=reason, code=code)
+        if self.estop is None or k < self.estop[0] or (k == self.estop[0] and self.estop[2] == STOP_SAFE_STATE):
+            self.estop = (k, reason, code)
+        return []
+
+    def _check_stop_due(self, k: int) -> bool:
+        """Lockstep: a check's e-stop is already due by cycle k (no second fault for the same stop)."""
+        return self.estop is not None and self.estop[0] <= k and self.estop[2] != STOP_SAFE_STATE
 
     def on_invalid(self, name: str, now: float, lost: bool = False) -> list[Frame]:
         """Lockstep: a joint state or the torques of this cycle missing or invalid still close their part of
@@ -413,7 +431,7 @@ class Supervisor(NodeBase):
             self.cycle += 1
             return self.stop(now)
         if self.estop is not None and self.cycle >= self.estop[0]:
-            return self.stop(now, reason=self.estop[1], code=STOP_SAFE_STATE)
+            return self.stop(now, reason=self.estop[1], code=self.estop[2])
         return self._end_of_cycle(now)
 
     def _limit_stop(self, now: float, j: int, k: int, q: float) -> list[Frame]:
@@ -426,7 +444,7 @@ class Supervisor(NodeBase):
                             "text": f"joint_{j + 1}: at {q:+.4f} rad in cycle {k}, within {self.margin[j]:g} rad "
                                     f"of its limit {side:+g} rad: e-stop"})
         return [self.emcy(EMCY_JOINT_LIMIT, k, j + 1, 0),
-                *self.stop(now, reason=f"joint_{j + 1} limit", code=STOP_LIMIT)]
+                *self._estop(now, k, f"joint_{j + 1} limit", STOP_LIMIT)]
 
     def on_heartbeat(self, f: Frame, now: float) -> list[Frame]:
         peer = self.hb_names[f.NAME]
@@ -476,7 +494,7 @@ class Supervisor(NodeBase):
             if self.realtime:
                 return self.stop(now, reason=f"{peer} safe state", code=STOP_SAFE_STATE)
             if self.estop is None or f.cycle + 1 < self.estop[0]:
-                self.estop = (f.cycle + 1, f"{peer} safe state")
+                self.estop = (f.cycle + 1, f"{peer} safe state", STOP_SAFE_STATE)
         return []
 
     def report(self) -> dict:
