@@ -135,3 +135,18 @@ def test_rerun_flag_before_the_config() -> None:
         a = parser().parse_args(argv)
         _split_rerun(a)
         assert (a.config, a.rerun) == (config, words), argv
+
+
+def test_cpu_per_cycle_falls_back_to_the_run_average_where_the_monitor_had_no_sample() -> None:
+    # A fast lockstep run on a loaded machine: the monitor, below every node, got no turn while the nodes
+    # ran, so it has no CPU figure for them; the finisher gives their run-phase CPU over the cycles run.
+    from hil.viz.final import _cpu_averages
+
+    summary = {"nodes": [{"name": "joint_1", "cpu_run_s": 0.35}, {"name": "plant", "cpu_run_s": 0.7},
+                         {"name": "joint_2"}], "bus_tap": {"name": "bus_tap", "cpu_run_s": 0.5}}
+    mon = {"name": "monitor", "cpu_run_s": 0.2, "cpu_cycles": {"joint_1": 0, "plant": 12, "bus_tap": 0}}
+    out = _cpu_averages(summary, mon, 10, 7)
+    assert set(out) == {"joint_1", "bus_tap", "monitor"}  # the plant was sampled; joint_2 has no figure at all
+    assert np.allclose(out["joint_1"][:7], 0.35e6 / 7) and np.isnan(out["joint_1"][7:]).all()
+    assert np.allclose(out["monitor"][:7], 0.2e6 / 7)
+    assert _cpu_averages(summary, None, 10, 7) == {} and _cpu_averages(summary, mon, 10, 0) == {}

@@ -354,7 +354,11 @@ class Monitor:
         """Each process's CPU time now (ns on the CPU, /proc/PID/schedstat), stamped with the wall clock;
         `_resolve_cpu` turns two samples into CPU per cycle once the log has reached their times."""
         wall = time.time()
-        if len(self.pids) < len(CPU_OF) and wall - self.pid_scan > 1.0:
+        # At every sample until every process is found: the nodes are forked after this process, and a sample
+        # before START is what the first one in the run is paired with. In a fast lockstep run this process may
+        # get its first turn in the run late and its next only after the nodes have exited; a scan once a
+        # second left it with no pair at all (no CPU per cycle in the recording).
+        if len(self.pids) < len(CPU_OF) and wall - self.pid_scan >= CPU_SAMPLE_S / 2:
             self.pid_scan = wall
             self._find_pids()
         for p, pid in self.pids.items():
@@ -365,11 +369,16 @@ class Monitor:
                 continue
             self.cpu_samples.setdefault(p, []).append((wall, ns))
 
-    def _resolve_cpu(self) -> None:
+    def _resolve_cpu(self, final: bool = False) -> None:
         if self.k < 1:
             return
         seen = self.ts_sync[: min(self.k, self.N) + 1]
         t_last = np.nanmax(seen) if np.isfinite(seen).any() else -np.inf
+        if final:
+            # Every SYNC is in: a sample taken after the last one spans the cycles up to the end. In a fast
+            # lockstep run on a loaded machine this lowest-priority process may get no turn between START
+            # and STOP, and then that is the only span there is.
+            t_last = np.inf
         for p, samples in self.cpu_samples.items():
             while len(samples) >= 2 and samples[1][0] <= t_last:
                 (w0, n0), (w1, n1) = samples[0], samples[1]
@@ -419,7 +428,7 @@ class Monitor:
         from hil.viz import signals
 
         upto = min(upto, self.N + 1)
-        self._resolve_cpu()
+        self._resolve_cpu(final=upto > self.N)
         k0 = self.emitted
         if upto > k0:
             arrays = {key: a[k0:upto] for key, a in self.a.items()}
@@ -499,7 +508,10 @@ class Monitor:
         record = {"name": "monitor", "frames": self.frames, "bad_frames": self.bad_frames,
                   "cycles_sent": self.emitted, "events": self.n_events, "setpoint_mismatch": self.setpoint_mismatch,
                   "too_late": self.too_late,
-                  "cpu_s": _cpu(), "cpu_run_s": run_cpu, "pids": self.pids, "error": self.error}
+                  "cpu_s": _cpu(), "cpu_run_s": run_cpu, "pids": self.pids, "error": self.error,
+                  # How many cycles got a CPU figure from the OS, per process (the finisher fills a process
+                  # with none from the run's average: hil.viz.final).
+                  "cpu_cycles": {p: int(np.isfinite(a).sum()) for p, a in self.cpu.items()}}
         self.parts.mkdir(parents=True, exist_ok=True)
         tmp = self.parts / f"{RECORD_FILE}.tmp"
         tmp.write_text(json.dumps(record, indent=1))

@@ -92,6 +92,24 @@ def _live_extent(live: Path) -> tuple[int, bool]:
     return last + 1, bool(reader.blueprints())
 
 
+def _cpu_averages(summary: dict, mon: dict | None, n_cycles: int, ran: int) -> dict[str, np.ndarray]:
+    """CPU per cycle for each process the monitor could not sample in the run: its run-phase CPU over the
+    cycles run, in every cycle. In a fast lockstep run on a loaded machine the monitor, below every node,
+    may get no turn from the nodes' start to their exit; the processes' own records still have their CPU."""
+    if mon is None or ran <= 0:
+        return {}
+    got = mon.get("cpu_cycles") or {}
+    records = {n.get("name"): n for n in [*summary.get("nodes", []), summary.get("bus_tap") or {}, mon]}
+    out = {}
+    for p in lay.CPU_OF:
+        cpu_s = (records.get(p) or {}).get("cpu_run_s")
+        if got.get(p, 0) == 0 and cpu_s is not None:
+            a = np.full(n_cycles, np.nan)
+            a[: min(ran, n_cycles)] = float(cpu_s) * 1e6 / ran
+            out[p] = a
+    return out
+
+
 def finish_stack(cfg: Any, out: Path, plan: Plan, summary: dict) -> dict:
     """Log the node-internal signals of a finished stack run and write DIR/run.rrd; returns a record."""
     from hil.sim import trace
@@ -125,9 +143,19 @@ def finish_stack(cfg: Any, out: Path, plan: Plan, summary: dict) -> dict:
                 node_timing.update({lay.timing(node, what): z[what] for what in lay.NODE_TIMING if what in z.files})
     arrays.update(node_timing)
     T = cfg.run.period_s
+    # Up to the last cycle computed, not the whole plan: a run stopped early ran fewer cycles.
+    ran = N
+    if "u" in arrays:
+        done = np.flatnonzero(np.isfinite(arrays["u"]).any(axis=1))
+        ran = int(done[-1]) + 1 if done.size else 0
+    average = _cpu_averages(summary, mon, N, ran)
+    if average:
+        info["cpu_per_cycle_from_run_average"] = sorted(average)
+        arrays.update({lay.timing(p, "cpu_per_cycle_us"): a for p, a in average.items()})
     rec = open_stream(plan, final)
     try:
-        keys: set[str] = set(signals.INTERNAL_KEYS) | set(node_timing)
+        keys: set[str] = set(signals.INTERNAL_KEYS) | set(node_timing) | {lay.timing(p, "cpu_per_cycle_us")
+                                                                          for p in average}
         k_from = N + 1
         tree = None
         if mon is None or mon.get("error") or int(mon.get("cycles_sent") or 0) < N:
@@ -138,11 +166,6 @@ def finish_stack(cfg: Any, out: Path, plan: Plan, summary: dict) -> dict:
                 signals.log_static(rec, str(arm.urdf_path), arm.n)
             info["backfilled_from_cycle"] = k_from
         signals.log_arrays(rec, arrays, 0, N + 1, T, arm, keys=keys)
-        # Up to the last cycle computed, not the whole plan: a run stopped early ran fewer cycles.
-        ran = N
-        if "u" in arrays:
-            done = np.flatnonzero(np.isfinite(arrays["u"]).any(axis=1))
-            ran = int(done[-1]) + 1 if done.size else 0
         if k_from < ran:
             signals.log_arrays(rec, arrays, k_from, ran, T, arm, tree=tree, keys=signals.BUS_KEYS)
         signals.log_text(rec, lay.EVENTS_RUN, _run_events(summary), T)
