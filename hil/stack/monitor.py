@@ -44,6 +44,7 @@ from hil.viz import layout as lay
 
 POLL_S = 0.02
 FLUSH_S = 0.2
+PID_SCAN_FAST_S = 5.0  # the nodes' pids are looked for at every CPU sample this long, then once a second
 CPU_SAMPLE_S = 0.05  # each process's CPU time is sampled this often (CPU per cycle between samples)
 LIVE_PART = "live.rrd"
 RECORD_FILE = "monitor.json"
@@ -150,6 +151,7 @@ class Monitor:
         self.cpu_at_stop: float | None = None
         self.cpu_samples: dict[str, list[tuple[float, int]]] = {}
         self.pid_scan = 0.0
+        self.pid_scan_from: float | None = None
         self.rec = None
         self.tree = None
         self.error: str | None = None
@@ -358,7 +360,11 @@ class Monitor:
         # before START is what the first one in the run is paired with. In a fast lockstep run this process may
         # get its first turn in the run late and its next only after the nodes have exited; a scan once a
         # second left it with no pair at all (no CPU per cycle in the recording).
-        if len(self.pids) < len(CPU_OF) and wall - self.pid_scan >= CPU_SAMPLE_S / 2:
+        # After the first few seconds, once a second (a process that never appears costs little).
+        if self.pid_scan_from is None:
+            self.pid_scan_from = wall
+        every = CPU_SAMPLE_S / 2 if wall - self.pid_scan_from < PID_SCAN_FAST_S else 1.0
+        if len(self.pids) < len(CPU_OF) and wall - self.pid_scan >= every:
             self.pid_scan = wall
             self._find_pids()
         for p, pid in self.pids.items():
