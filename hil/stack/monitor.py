@@ -356,11 +356,9 @@ class Monitor:
         """Each process's CPU time now (ns on the CPU, /proc/PID/schedstat), stamped with the wall clock;
         `_resolve_cpu` turns two samples into CPU per cycle once the log has reached their times."""
         wall = time.time()
-        # At every sample until every process is found: the nodes are forked after this process, and a sample
-        # before START is what the first one in the run is paired with. In a fast lockstep run this process may
-        # get its first turn in the run late and its next only after the nodes have exited; a scan once a
-        # second left it with no pair at all (no CPU per cycle in the recording).
-        # After the first few seconds, once a second (a process that never appears costs little).
+        # At every sample for the first few seconds, then once a second: the nodes are forked after this
+        # process, and a sample before START is what the first one in the run is paired with (in a fast
+        # lockstep run this process may get no other turn until the nodes have exited).
         if self.pid_scan_from is None:
             self.pid_scan_from = wall
         every = CPU_SAMPLE_S / 2 if wall - self.pid_scan_from < PID_SCAN_FAST_S else 1.0
