@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import select
+import struct
 import subprocess
 import sys
 import textwrap
@@ -343,6 +344,30 @@ def test_fast_path_reads_several_sockets_in_arrival_order(twenty_per_socket: int
         assert [g[0] for g in got] == order
         assert [g[1][0] for g in got] == [k & 0xFF for k in range(len(order))]
         assert own.recv() is None and own.dropped == len(order)  # its own echoes
+
+
+@pytest.mark.usefixtures("private_netns")
+def test_fast_path_batches_several_sockets_in_arrival_order(twenty_per_socket: int) -> None:
+    """What the bus tap reads a poll with (`Port.read_all`): every socket's queue by recvmmsg
+    (hil.bus.mmsg), merged in the order sent, echoes dropped, at most `most` at a time."""
+    from hil.bus import fastpath
+
+    ids = list(range(0x300, 0x300 + 45))
+    with _bus(45110, ids) as rx, _bus(45110, ids) as tx:
+        assert len(rx.rx_sockets) >= 3
+        p, own = fastpath.port(rx), fastpath.port(tx)
+        assert p is not None and own is not None and p.batches is not None
+        order = [ids[(k * 7) % len(ids)] for k in range(200)]
+        for k, i in enumerate(order):
+            own.send(i, bytes([k & 0xFF]) * 8, False, False)
+        assert select.select([rx.fileno()], [], [], 1.0)[0] == [rx.fileno()]
+        time.sleep(0.01)
+        first = p.read_all(150)
+        got = first + p.read_all()
+        assert len(first) == 150
+        assert [struct.unpack_from("<I", raw)[0] for raw, _, _ in got] == order
+        assert [raw[8] for raw, _, _ in got] == [k & 0xFF for k in range(len(order))]
+        assert own.read_all() == [] and own.dropped == len(order)  # its own echoes
 
 
 @pytest.mark.usefixtures("private_netns")

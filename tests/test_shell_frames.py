@@ -86,7 +86,10 @@ def test_readers_by_socket(rig: tuple) -> None:
     assert sh.fused_boxes is not None and [d.__name__ for d in sh.fused_boxes] == ["read_box", "read_box"]
 
 
-def test_coprocessor_sync_mailbox_and_its_burst(stack_runner: StackRunner, tmp_path: Path) -> None:
+@pytest.mark.parametrize("slots", [fastpath.BATCH_SLOTS, 4])
+def test_coprocessor_sync_mailbox_and_its_burst(stack_runner: StackRunner, tmp_path: Path, slots: int,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(fastpath, "BATCH_SLOTS", slots)  # 4: the burst takes two recvmmsg
     cfg = load_config(stack_runner.config({"run.mode": "realtime"}, tmp_path / "run"))
     sh = Shell("dynamics", cfg, None)
     sh.open()
@@ -101,8 +104,11 @@ def test_coprocessor_sync_mailbox_and_its_burst(stack_runner: StackRunner, tmp_p
         for j in range(1, 7):
             _tx(sh, drv, f"JOINT_STATE_J{j}", cycle=0, enc_count=0, qd_est=0.0, u=0.0)
         time.sleep(0.01)
-        # The six joint states are a burst (NodeBase.bursts): one call of the reader takes them all.
+        # The six joint states are a burst (NodeBase.bursts): one call of the reader takes them all, by
+        # recvmmsg (hil.bus.mmsg), in as many system calls as its slots need.
         (fd,) = sh.fused
+        assert sh.fused[fd].__qualname__.startswith("Shell._fused_batch")
+        assert sh.ports["ctrl"].batches[0].slots == slots
         sh.fused[fd]()
         assert sh.ports["ctrl"].received == 6 and not select.select([fd], (), (), 0)[0]
         assert sh.node.computed == 0  # and it computed the torques of cycle 0

@@ -25,6 +25,7 @@ from collections.abc import Callable
 
 import can
 
+from hil.bus import mmsg
 from hil.bus import udp_loopback as udp
 from hil.bus.codec import FrameError
 
@@ -37,6 +38,9 @@ _FIONREAD = termios.FIONREAD
 _FLAGS = 0xE0000000  # EFF, RTR, ERR: none of them on the stack's frames
 _PACK_FD, _PACK_CLASSIC = udp._FD.pack, udp._CLASSIC.pack
 _FDF, _FDF_BRS = udp._CANFD_FDF, udp._CANFD_FDF | udp._CANFD_BRS
+
+BATCH_SLOTS = 32  # datagrams one recvmmsg takes: a cycle's burst in one call, the tap's 10 ms in a few
+_HAVE_MMSG = mmsg.available()
 
 # (can_id, payload, kernel receive time on the wall clock) or None when nothing is queued.
 Received = tuple[int, bytes, float] | None
@@ -64,6 +68,9 @@ class Port:
         self._ask = fcntl.ioctl if own is not None and self._one is not None else None
         self._fd = rx[0].fileno() if rx else -1
         self._queued = array.array("i", [0])
+        # UDP: each socket's queue in one recvmmsg (`hil.bus.mmsg`), for the readers of bursts.
+        self.batches = tuple(mmsg.Batch(s, BATCH_SLOTS) for s in rx) if own is not None and _HAVE_MMSG else None
+        self._own8 = mmsg.sockaddr(*own) if own is not None else b""
         self.sent = 0
         self.received = 0
         self.dropped = 0  # echoes, and frames that are not the stack's (error, remote, extended, short)
@@ -138,6 +145,8 @@ class Port:
 
     def read_all(self, most: int | None = None) -> list[tuple[bytes, float, int]]:
         """Everything queued (at most `most`), as `recv_raw` gives it one at a time, in one list."""
+        if self.batches is not None:
+            return self._read_batches(most)
         if self._one is None or self._batch:
             out = []
             while (most is None or len(out) < most) and (d := self.recv_raw()) is not None:
@@ -159,6 +168,34 @@ class Port:
             else:
                 append((raw, _stamp(anc), flags))
         return out
+
+    def _read_batches(self, most: int | None) -> list[tuple[bytes, float, int]]:
+        """`read_all` by recvmmsg: every socket's queue, merged by receive time where there are several."""
+        queue = self._batch
+        if not queue:
+            got: list[tuple[bytes, float, int]] = []
+            for b in self.batches:  # type: ignore[union-attr]
+                while self.take(b, got) == b.slots:
+                    pass
+            if len(self.batches) > 1:  # type: ignore[arg-type]
+                got.sort(key=_by_time)
+            if most is None or len(got) <= most:
+                return got
+            queue.extend(got)
+        return [queue.popleft() for _ in range(min(len(queue), most if most is not None else len(queue)))]
+
+    def take(self, b: mmsg.Batch, out: list[tuple[bytes, float, int]]) -> int:
+        """One recvmmsg on batch b: its datagrams appended to `out` as (frame, kernel receive time, flags),
+        own echoes and runts dropped; how many slots it filled."""
+        n = b.read()
+        unpack, area, stride, sizes, own, frame = mmsg.SLOT.unpack_from, b.area, b.stride, b.sizes, self._own8, b.frame
+        for i in range(n):
+            src, _, kind, sec, nsec, _, _, _ = unpack(area, i * stride)
+            if src == own or sizes[i] < 8:
+                self.dropped += 1
+                continue
+            out.append((frame(i), sec + nsec * 1e-9 if kind == _SO_TIMESTAMPNS else 0.0, b.flags[i]))
+        return n
 
     def _read(self, sock: socket.socket) -> tuple[bytes, float, int] | None:
         while True:

@@ -333,6 +333,9 @@ class Shell:
         if self.gate is not None or self.absent is not None or port is None or port._one is None or \
                 port._ask is None:
             return None
+        # A socket that carries a burst (several frames a wake-up): its whole queue in one recvmmsg.
+        if port.batches is not None and not self.node.bursts.isdisjoint(self.codec.name_of(i) for i in routes):
+            return self._fused_batch(port, routes, woke, not unstamped)
         recvmsg, ioctl, fd, own, queued = port._one.recvmsg, port._ask, port._fd, port._own, port._queued
         header, timespec = fastpath._HEADER.unpack_from, fastpath._TIMESPEC.unpack
         mtu, anc_size, dontwait = fastpath.udp.CANFD_MTU, fastpath._ANCILLARY, fastpath._DONTWAIT
@@ -425,6 +428,68 @@ class Shell:
                 if not queued[0]:
                     return
         return read_box if unstamped else drain
+
+    def _fused_batch(self, port: fastpath.Port, routes: dict[int, Route], woke: bool, stamped: bool
+                     ) -> Callable[[], None]:
+        """`_fused` for a socket whose frames come in bursts: everything it holds in one system call
+        (`hil.bus.mmsg`), each frame then handed on as `_fused`'s drain does. A frame that arrives while the
+        batch is handled is read too."""
+        batch = port.batches[0]  # type: ignore[index]
+        ioctl, fd, queued, fionread = port._ask, port._fd, port._queued, fastpath._FIONREAD
+        read, slots, area, stride, sizes, payload = batch.read, batch.slots, batch.area, batch.stride, \
+            batch.sizes, batch.payload
+        unpack, own, stamp_kind = fastpath.mmsg.SLOT.unpack_from, port._own8, fastpath._SO_TIMESTAMPNS
+        monotonic, offset, node, wakes = time.monotonic, self.wall_offset, self.node, self.wakes_us
+        poll_ids = self.poll_ids
+        poll_first = woke and bool(self.mailboxes)
+
+        def drain() -> None:
+            polled = not poll_first
+            while True:
+                n = read()
+                for i in range(n):
+                    src, _, kind, sec, nsec, can_id, length, _ = unpack(area, i * stride)
+                    size = sizes[i]
+                    if src == own or size < 8 or can_id & 0xE0000000 or length > size - 8:
+                        port.dropped += 1
+                        continue
+                    port.received += 1
+                    if not polled and (poll_ids is None or can_id in poll_ids):
+                        self._poll_mailboxes()  # what waited there arrived before the frame that woke us
+                        polled = True
+                    now = monotonic()
+                    r = routes.get(can_id)
+                    if r is None:
+                        self.ignored += 1
+                        continue
+                    data = payload(i, length)
+                    if (f := r[1](data)) is None:
+                        # Off the compiled decoder's common case: the general path decides.
+                        ts = sec + nsec * 1e-9 if stamped and kind == stamp_kind else 0.0
+                        self._deliver((can_id, data, ts), routes, now, woke)
+                        continue
+                    if stamped and kind == stamp_kind:  # `_arrival`, inlined
+                        arrival = sec + nsec * 1e-9 - offset
+                        if not now - 1.0 < arrival <= now:
+                            arrival = now
+                    else:
+                        arrival = now
+                    if woke and self.in_run:
+                        wakes[self.n_wakes & (WAKE_RING - 1)] = (now - arrival) * 1e6
+                        self.n_wakes += 1
+                    node.handled_at = now
+                    out = r[0](f, arrival)
+                    if node.send_delay_s > 0.0 or node.unflushed:
+                        self._after(out, arrival)
+                    elif out:
+                        self.send(out)
+                # Frames that came in while these were handled (a burst from both CPUs) belong to this
+                # wake-up: FIONREAD, cheaper than the wake-up select would give for them.
+                if n < slots:
+                    ioctl(fd, fionread, queued, True)
+                    if not queued[0]:
+                        return
+        return drain
 
     def _unstamped(self, routes: dict[int, Route]) -> bool:
         """Whether a mailbox's frames may be read without their timestamps and source address: the node
