@@ -25,6 +25,7 @@ name the node.
 from __future__ import annotations
 
 import ctypes
+import gc
 import json
 import multiprocessing
 import multiprocessing.connection
@@ -176,6 +177,12 @@ class Stack:
         (self.out / "logs").mkdir(exist_ok=True)
         sys.stdout.flush()
         sys.stderr.flush()
+        # What the imports and the kernels left, frozen once here rather than collected in each child:
+        # a node's collection before READY (shell `_prepare`) then walks only what it built itself, not the
+        # whole inherited heap (about 50 ms of CPU per node at boot, on two CPUs), and no collection
+        # writes to the inherited pages, which stay shared instead of being copied.
+        gc.collect()
+        gc.freeze()
         for p in PROCESSES:
             if p.name in self.skip:
                 continue
