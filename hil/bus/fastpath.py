@@ -175,7 +175,7 @@ class Port:
         if not queue:
             got: list[tuple[bytes, float, int]] = []
             for b in self.batches:  # type: ignore[union-attr]
-                while self.take(b, got) == b.slots:
+                while self._take(b, got) == b.slots:
                     pass
             if len(self.batches) > 1:  # type: ignore[arg-type]
                 got.sort(key=_by_time)
@@ -184,7 +184,7 @@ class Port:
             queue.extend(got)
         return [queue.popleft() for _ in range(min(len(queue), most if most is not None else len(queue)))]
 
-    def take(self, b: mmsg.Batch, out: list[tuple[bytes, float, int]]) -> int:
+    def _take(self, b: mmsg.Batch, out: list[tuple[bytes, float, int]]) -> int:
         """One recvmmsg on batch b: its datagrams appended to `out` as (frame, kernel receive time, flags),
         own echoes and runts dropped; how many slots it filled."""
         n = b.read()
