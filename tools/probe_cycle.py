@@ -127,6 +127,14 @@ def _drain(sock: socket.socket) -> int:
         n += 1
 
 
+def _six(wake: socket.socket) -> bool:
+    """A cycle's six frames (joint states, DAC codes) read as they come; False if they stop coming."""
+    have = 0
+    while have < 6 and select.select([wake], (), (), 0.5)[0]:
+        have += _drain(wake)
+    return have >= 6
+
+
 def joint(j: int, a: argparse.Namespace) -> dict:
     _sched(60 - j, (j - 1) % 2, a.fifo)
     wake = _rx(CTRL_PORT, [SYNC, TORQUE])
@@ -159,10 +167,7 @@ def dynamics(a: argparse.Namespace) -> dict:
     torque = struct.Struct("<HI6hH")
     c0 = _cpu()
     for k in range(a.cycles):
-        have = 0
-        while have < 6 and select.select([wake], (), (), 0.5)[0]:
-            have += _drain(wake)
-        if have < 6:
+        if not _six(wake):
             break
         _send(tx, CTRL_PORT, TORQUE, torque.pack(k & 0xFFFF, 0, 0, 0, 0, 0, 0, 0, 0))
     return {"cpu_s": _cpu() - c0}
@@ -173,10 +178,7 @@ def plant(a: argparse.Namespace) -> dict:
     wake, tx = _rx(WIRING_PORT, [DAC + j for j in JOINTS]), _tx()
     c0 = _cpu()
     for k in range(a.cycles):
-        have = 0
-        while have < 6 and select.select([wake], (), (), 0.5)[0]:
-            have += _drain(wake)
-        if have < 6:
+        if not _six(wake):
             break
         for j in JOINTS:
             _send(tx, WIRING_PORT, ENCODER + j, struct.pack("<HH", (k + 1) & 0xFFFF, 100), fd=False)

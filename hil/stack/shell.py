@@ -468,6 +468,7 @@ class Shell:
                         ts = sec + nsec * 1e-9 if stamped and kind == stamp_kind else 0.0
                         self._deliver((can_id, data, ts), routes, now, woke)
                         continue
+                    # From here as `_fused`'s drain: inlined there and here, a call a frame being what both save.
                     if stamped and kind == stamp_kind:  # `_arrival`, inlined
                         arrival = sec + nsec * 1e-9 - offset
                         if not now - 1.0 < arrival <= now:
