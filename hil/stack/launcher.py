@@ -42,6 +42,7 @@ from rich.console import Console
 from hil.config import RunConfig, dump_config
 from hil.errors import ConfigError
 from hil.sim import trace
+from hil.stack.common import POLLER, PROC_TITLE, check_stack_config
 from hil.stack.processes import NODES, PROCESSES, Process
 from hil.stack.tap import BUS_LOAD_FILE, TAP_FILE
 
@@ -53,8 +54,6 @@ TAP_READY_S = 10.0
 WAIT_POLL_S = 0.02  # before START: how often the launcher looks for START and dead children
 WAIT_IDLE_S = 1.0  # in the run: it sleeps until a child exits, at most this long
 _PR_SET_PDEATHSIG = 1
-PROC_TITLE = "hil-node"
-POLLER = "idle_poller"  # the title's role word of an idle poller (not a row of the process table)
 
 __all__ = ["BUS_LOAD_FILE", "EXIT_INTERRUPTED", "EXIT_NODE_DIED", "EXIT_OK", "EXIT_START_FAILED", "run_stack"]
 
@@ -421,11 +420,6 @@ def collect(cfg: RunConfig, out: Path, pids: dict[str, int]) -> dict:
     summary["events"] = sup.get("events", [])
     summary["scheduling"] = {n["name"]: n.get("sched") for n in nodes}
     return summary
-
-
-def check_stack_config(cfg: RunConfig) -> None:
-    if cfg.sim.wire != "dbc":
-        raise ConfigError("sim.wire", "the stack carries DBC frames; 'ideal' is for hil simulate only")
 
 
 def _cpu_self() -> float:

@@ -338,7 +338,7 @@ class Monitor:
 
     # -- CPU per cycle, from the OS --------------------------------------------------------------
     def _find_pids(self) -> None:
-        from hil.stack.launcher import PROC_TITLE
+        from hil.stack.common import PROC_TITLE
 
         want = {f"{PROC_TITLE} {p} --out {self.out}": p for p in CPU_OF}
         for d in Path("/proc").iterdir():

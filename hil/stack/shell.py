@@ -672,7 +672,7 @@ def run_node(role: str, cfg: RunConfig, out: Path | None, sched: dict | None = N
     # Under the launcher a terminal's Ctrl-C reaches the whole process group; the launcher
     # alone answers it (and stops the nodes with SIGTERM), so a node ignores it there.
     signal.signal(signal.SIGINT, signal.SIG_IGN if os.environ.get("HIL_LAUNCHED") else _on_signal)
-    from hil.stack.launcher import check_stack_config
+    from hil.stack.common import check_stack_config
 
     check_stack_config(cfg)
     if os.environ.get("HIL_STOP_AT_BOOT") == role:
