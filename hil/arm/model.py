@@ -220,9 +220,10 @@ def load_arm(path: str | Path | None = None) -> ArmModel:
     name, bodies = parse_urdf(path)
     model = _from_bodies(name, bodies, drive, path.resolve())
     if drive is None:
-        from hil.arm.dynamics import mass_matrix
-
-        J = np.diag(mass_matrix(model, np.zeros(model.n))).copy()
+        # D(0)'s diagonal, by the kernel behind hil.arm.dynamics.mass_matrix (which imports this module).
+        D = np.empty((model.n, model.n))
+        kernels.entry(kernels.mass_matrix_py)(model.P, model.scratch.W, np.zeros(model.n), D)
+        J = np.diag(D).copy()
         kv = np.full(model.n, 20.0)
         model = model.replace(J=J, kp=kv**2 / 4.0, kv=kv)
     return model

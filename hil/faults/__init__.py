@@ -27,21 +27,13 @@ from types import ModuleType
 
 import numpy as np
 
-from hil.bus.codec import Codec, FrameError
+from hil.bus.codec import Codec
 from hil.config import RunConfig
 from hil.errors import ConfigError
 from hil.faults import frames, nodes, sensors, timing
 
 # kind -> the module that checks and records it.
 FAMILIES: dict[str, ModuleType] = {kind: mod for mod in (timing, sensors, frames, nodes) for kind in mod.KINDS}
-
-
-def check_frame_name(key: str, name: str, codec: Codec) -> None:
-    try:
-        codec.frame_id(name)
-    except FrameError:
-        raise ConfigError(key, f"unknown frame {name!r}; known: the DBC's "
-                               f"({', '.join(codec.names()[:6])}, ...)") from None
 
 
 def check_faults(cfg: RunConfig, codec: Codec, n_cycles: int) -> None:

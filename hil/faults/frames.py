@@ -36,7 +36,7 @@ def _n_joints(codec: Codec) -> int:
 
 
 def check(i: int, f: FrameFault, cfg: RunConfig, codec: Codec, n_cycles: int) -> None:
-    from hil.faults import check_frame_name
+    from hil.faults.frame_names import check_frame_name
 
     key = f"faults.{i}"
     nj = _n_joints(codec)

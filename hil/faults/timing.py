@@ -20,7 +20,7 @@ DEFAULT_BABBLE_ID = 0x001  # above every frame of the DBC in arbitration
 
 def check(i: int, f: BabbleFault | BitrateFault, cfg: RunConfig, codec: Codec, n_cycles: int) -> None:
     if isinstance(f, BabbleFault) and f.frame is not None:
-        from hil.faults import check_frame_name
+        from hil.faults.frame_names import check_frame_name
 
         check_frame_name(f"faults.{i}.frame", f.frame, codec)
 
