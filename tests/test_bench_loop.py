@@ -18,7 +18,7 @@ import pytest
 from conftest import realtime_slot
 from rich.console import Console
 
-from hil.bench import loop
+from hil.bench import cyclictest, figures, load, loop, machine, realtime, runs
 
 PERIOD = 0.002
 T0, T1 = 100.0, 103.5  # the canned realtime run phase, CLOCK_MONOTONIC
@@ -61,15 +61,15 @@ def canned_summary(mode: str = "realtime", t0: float = T0, phase_s: float = 3.5,
     }
 
 
-def canned_run(mode: str = "realtime", launch_before: float = 1.2, after: float = 0.8, **kw: object) -> loop.StackRun:
+def canned_run(mode: str = "realtime", launch_before: float = 1.2, after: float = 0.8, **kw: object) -> runs.StackRun:
     s = canned_summary(mode, **kw)  # type: ignore[arg-type]
-    run = loop.StackRun(mode, Path(f"/tmp/canned/{mode}"), rc=0, summary=s, busy=0.5)
+    run = runs.StackRun(mode, Path(f"/tmp/canned/{mode}"), rc=0, summary=s, busy=0.5)
     t0, t1 = run.run_window
     run.t_launch, run.t_exit = t0 - launch_before, t1 + after
     return run
 
 
-def canned_cyclictest(t_base: float = 98.0, inside_us: int = 40, outside_us: int = 5000) -> loop.CyclicResult:
+def canned_cyclictest(t_base: float = 98.0, inside_us: int = 40, outside_us: int = 5000) -> cyclictest.CyclicResult:
     """`cyclictest -v` lines, each read 3-11 ms after its wake-up; latencies high outside the run phase."""
     lines = [(0.0 + t_base, "# /dev/cpu_dma_latency set to 0us"), (t_base, "Thread 0 Interval: 2000")]
     for c in range(3000):
@@ -78,12 +78,12 @@ def canned_cyclictest(t_base: float = 98.0, inside_us: int = 40, outside_us: int
         lines.append((t + 0.003 + (c % 5) * 0.002, f"       0:    {c:5d}:    {lat:5d}"))
     lines.append((t_base + 7.0, "       1:        0:      999"))  # another thread: not ours
     lines.append((t_base + 7.0, "T: 0 ( 4242) P:80 I:2000 C:   3000 Min:     40 Act:   40 Avg:   40 Max:  5000"))
-    return loop.parse_cyclictest(lines, PERIOD)
+    return cyclictest.parse_cyclictest(lines, PERIOD)
 
 
-def evaluate(rt: loop.StackRun | None = None, ls: loop.StackRun | None = None, lo: loop.StackRun | None = None,
-             cyc: loop.CyclicResult | None = None, policy: dict | None = FIFO80, note: str = "ok",
-             ncpu: int = 2) -> dict[str, loop.Figure]:
+def evaluate(rt: runs.StackRun | None = None, ls: runs.StackRun | None = None, lo: runs.StackRun | None = None,
+             cyc: cyclictest.CyclicResult | None = None, policy: dict | None = FIFO80, note: str = "ok",
+             ncpu: int = 2) -> dict[str, figures.Figure]:
     figs = loop.evaluate(rt, ls, lo, cyc, note, policy, ncpu)
     return {f.key: f for f in figs}
 
@@ -97,19 +97,20 @@ def test_parse_cyclictest_verbose_and_its_time_base() -> None:
     assert r.t_base == pytest.approx(98.003, abs=1e-9)  # the earliest read, 3 ms after the wake-up
     inside = r.window(T0, T1)
     assert 1745 <= len(inside) <= 1752
-    assert loop.pct(inside)["p99"] == 40.0  # the 5 ms wake-ups outside the run phase are cut out
-    assert loop.pct(r.window(None, None))["p99"] == 5000.0
+    assert figures.pct(inside)["p99"] == 40.0  # the 5 ms wake-ups outside the run phase are cut out
+    assert figures.pct(r.window(None, None))["p99"] == 5000.0
 
 
 def test_parse_cyclictest_nothing() -> None:
-    r = loop.parse_cyclictest([(1.0, "cyclictest: unrecognized option '--nope'")], PERIOD)
+    r = cyclictest.parse_cyclictest([(1.0, "cyclictest: unrecognized option '--nope'")], PERIOD)
     assert r.n == 0 and r.t_base is None and r.window(0.0, 1.0) == []
 
 
 def test_bench_never_installs(monkeypatch: pytest.MonkeyPatch) -> None:
-    assert "apt-get" not in inspect.getsource(loop)
+    for mod in (cyclictest, figures, load, loop, machine, realtime, runs):
+        assert "apt-get" not in inspect.getsource(mod), mod.__name__
     monkeypatch.setenv("PATH", "/nonexistent")
-    exe, why = loop.find_cyclictest()
+    exe, why = cyclictest.find_cyclictest()
     assert exe is None and "missing" in why
 
 
@@ -117,17 +118,17 @@ def test_bench_never_installs(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_judge() -> None:
-    assert loop.judge(0.01, "<=", 0.01) is True
-    assert loop.judge(0.011, "<=", 0.01) is False
-    assert loop.judge(3.0, ">=", 3.0) is True
-    assert loop.judge(2.9, ">=", 3.0) is False
-    assert loop.judge(None, "<=", 1.0) is None
-    assert loop.judge(1.0, None, None) is None
-    assert loop.judge(1.0, "<=", None) is None
+    assert figures.judge(0.01, "<=", 0.01) is True
+    assert figures.judge(0.011, "<=", 0.01) is False
+    assert figures.judge(3.0, ">=", 3.0) is True
+    assert figures.judge(2.9, ">=", 3.0) is False
+    assert figures.judge(None, "<=", 1.0) is None
+    assert figures.judge(1.0, None, None) is None
+    assert figures.judge(1.0, "<=", None) is None
 
 
 def test_targets_as_specified() -> None:
-    t = loop.TARGETS
+    t = figures.TARGETS
     assert list(t) == ["realtime_miss_rate", "realtime_latency_p50_us", "realtime_latency_p99_us",
                        "release_lateness_p99_us", "cyclictest_p99_us", "stack_cpu_fraction", "lockstep_rtf",
                        "startup_s", "lockstep_wall_s"]
@@ -137,8 +138,8 @@ def test_targets_as_specified() -> None:
     assert (t["lockstep_rtf"].op, t["lockstep_rtf"].value) == (">=", 3.0)
     assert t["startup_s"].value == 1.5 and t["lockstep_wall_s"].value == 3.0
     assert t["cyclictest_p99_us"].op is None
-    assert loop.RELEASE_VS_CYCLICTEST == 3.0
-    assert not hasattr(loop, "LOCKSTEP_RTF_TARGET")
+    assert figures.RELEASE_VS_CYCLICTEST == 3.0
+    assert not hasattr(figures, "LOCKSTEP_RTF_TARGET")
 
 
 def test_figures_from_canned_runs() -> None:
@@ -216,19 +217,19 @@ def test_missing_cpu_figure_named() -> None:
 def test_idle_pollers_are_said_beside_the_stacks_cpu_not_in_it() -> None:
     rt = canned_run()
     plain = evaluate(rt, cyc=canned_cyclictest())["stack_cpu_fraction"]
-    assert "idle pollers" not in plain.text and "pollers" not in loop._exit_text(rt)
+    assert "idle pollers" not in plain.text and "pollers" not in runs.exit_text(rt)
     rt.summary["idle_poll"] = {"pollers": {"cpus": [0, 1], "why": None, "cpu_s": 4.25}}
     f = evaluate(rt, cyc=canned_cyclictest())["stack_cpu_fraction"]
     assert f.value == plain.value == pytest.approx(0.4)  # their spinning is not the stack's work
     assert f.text.endswith("; idle pollers on CPUs [0, 1] spun 4.25 CPU-s apart from it")
-    assert "(the stack included, and the idle pollers' spinning)" in loop._exit_text(rt)
+    assert "(the stack included, and the idle pollers' spinning)" in runs.exit_text(rt)
 
 
 def test_loaded_figures_have_no_target() -> None:
     lo = canned_run()
     lo.summary["deadline"]["miss_rate"] = 0.5
     f = evaluate(canned_run(), lo=lo, cyc=canned_cyclictest())
-    for key in loop.LOADED_KEYS:
+    for key in load.LOADED_KEYS:
         assert f[key].met is None and f[key].target.op is None, key
     assert f["loaded_realtime_miss_rate"].value == 0.5
     assert f["loaded_realtime_miss_rate"].to_json()["unit"] == "fraction of cycles"
@@ -240,7 +241,7 @@ def test_loaded_figures_have_no_target() -> None:
 
 
 def test_node_figures() -> None:
-    nodes = loop.node_figures(canned_run())
+    nodes = realtime.node_figures(canned_run())
     assert list(nodes) == ["supervisor", "dynamics", *(f"joint_{j}" for j in range(1, 7)), "plant", "bus_tap"]
     j3 = nodes["joint_3"]
     assert j3["lateness_us"] == {"p50": 130.0, "p99": 230.0} == j3["wake_lateness_us"]  # wake, not the 0 recorded
@@ -252,7 +253,7 @@ def test_node_figures() -> None:
     assert tap["cpu_per_cycle_us"] == pytest.approx(0.5 / 1750 * 1e6)
     assert tap["sched"] == {"policy": "SCHED_FIFO", "priority": 1}
     assert set(tap["not_recorded"]) == {"wake_lateness_us", "exec_us", "lateness_us"}
-    assert loop.worst_joint_wake(nodes) == {"p50": 160.0, "p99": 260.0}
+    assert realtime.worst_joint_wake(nodes) == {"p50": 160.0, "p99": 260.0}
 
 
 # --- output -----------------------------------------------------------------------------------------
@@ -263,9 +264,9 @@ def _printed(width: int, load: bool = True) -> str:
     lo = canned_run() if load else None
     figs = loop.evaluate(rt, ls, lo, canned_cyclictest(), "ok", FIFO80, 2)
     con = Console(file=io.StringIO(), width=width, color_system=None)
-    loop.print_results(con, "hil bench loop: CT3 on T1", figs, loop.node_figures(rt),
+    loop.print_results(con, "hil bench loop: CT3 on T1", figs, realtime.node_figures(rt),
                        {"realtime": rt, "lockstep": ls, "loaded": lo})
-    con.print(loop.machine_text({"cpu_model": "Intel(R) Xeon(R) Processor", "nproc": 2, "kernel": "6.1",
+    con.print(machine.machine_text({"cpu_model": "Intel(R) Xeon(R) Processor", "nproc": 2, "kernel": "6.1",
                                  "python": "3.11.7", "loadavg_before": [7.1, 5.0, 2.2], "cpu_busy_before": 0.93,
                                  "cpu_busy_sample_s": 1.0}))
     return con.file.getvalue()  # type: ignore[attr-defined]
@@ -292,8 +293,8 @@ def test_printed_rows() -> None:
 def test_json_entries() -> None:
     rt, ls = canned_run(), canned_run("lockstep", t0=200.0, phase_s=1.0)
     figs = loop.evaluate(rt, ls, canned_run(), canned_cyclictest(), "ok", FIFO80, 2)
-    doc = json.loads(json.dumps(loop.result_json(figs, {"nproc": 2}, loop.node_figures(rt), {})))
-    for key in [*loop.TARGETS, *loop.LOADED_KEYS]:
+    doc = json.loads(json.dumps(figures.result_json(figs, {"nproc": 2}, realtime.node_figures(rt), {})))
+    for key in [*figures.TARGETS, *load.LOADED_KEYS]:
         e = doc[key]
         assert {"value", "target", "target_value", "met", "unit"} <= set(e), key
         assert isinstance(e["target"], str) and isinstance(e["value"], float), key
@@ -303,27 +304,27 @@ def test_json_entries() -> None:
 
 
 def test_machine_info_parts() -> None:
-    assert loop.cpu_model("processor\t: 0\nmodel name\t: Intel(R)  Xeon(R) Processor\n") == \
+    assert machine.cpu_model("processor\t: 0\nmodel name\t: Intel(R)  Xeon(R) Processor\n") == \
         "Intel(R) Xeon(R) Processor"
-    m = loop.machine_info(busy_s=0.05)
+    m = machine.machine_info(busy_s=0.05)
     assert m["nproc"] >= 1 and m["kernel"] and m["python"]
     assert m["cpu_busy_before"] is None or 0.0 <= m["cpu_busy_before"] <= 1.0
 
 
 def test_bench_config_on_its_own_ports(tmp_path: Path) -> None:
-    cfg = loop.bench_config()
+    cfg = runs.bench_config()
     assert (cfg.bus.ctrl.port, cfg.bus.wiring.port) == (47010, 47011)
     assert cfg.bus.ctrl.fd and cfg.bus.ctrl.hop_limit == 0
     assert (cfg.run.scheme, cfg.run.trajectory) == ("CT3", "T1")  # configs/default.toml
     from hil.config import load_config
 
-    back = load_config(loop.write_bench_config(tmp_path))
+    back = load_config(runs.write_bench_config(tmp_path))
     assert (back.bus.ctrl.port, back.bus.wiring.port) == (47010, 47011)
 
 
 def test_cpu_hog_is_killed_on_error() -> None:
     procs: list[subprocess.Popen] = []
-    with pytest.raises(RuntimeError), loop.cpu_hog(2) as hogs:
+    with pytest.raises(RuntimeError), load.cpu_hog(2) as hogs:
         procs = hogs
         assert len(procs) == 2 and all(p.poll() is None for p in procs)
         raise RuntimeError("a run failed")
@@ -345,16 +346,16 @@ def test_bench_loop_json(tmp_path: Path, private_netns: bool) -> None:
                               capture_output=True, text=True, timeout=240, check=False, pass_fds=(fd,))
     assert done.returncode == 0, done.stdout + done.stderr
     doc = json.loads(path.read_text())
-    cyclictest = doc["machine"].get("cyclictest") is not None
-    for key in loop.TARGETS:
+    has_cyclictest = doc["machine"].get("cyclictest") is not None
+    for key in figures.TARGETS:
         e = doc[key]
         assert {"value", "target", "target_value", "met", "unit"} <= set(e), key
         assert e["met"] in (True, False, None), key
-        if key in ("cyclictest_p99_us",) and not cyclictest:
+        if key in ("cyclictest_p99_us",) and not has_cyclictest:
             assert e["value"] is None
             continue
         assert isinstance(e["value"], (int, float)), (key, e, done.stdout)
-    if not cyclictest:
+    if not has_cyclictest:
         assert doc["release_lateness_p99_us"]["met"] is None
     for m in ("cpu_model", "nproc", "kernel", "python", "loadavg_before", "cpu_busy_before"):
         assert m in doc["machine"], m

@@ -98,14 +98,14 @@ def test_blueprint_and_styles_build() -> None:
 def test_bench_rerun_figures_on_canned_runs() -> None:
     from test_bench_loop import canned_run
 
-    from hil.bench import loop
+    from hil.bench import rerun
 
     rt, ls = canned_run("realtime"), canned_run("lockstep", t0=200.0, phase_s=1.0, launch_before=1.0, after=0.5)
     rt_on, ls_on = canned_run("realtime"), canned_run("lockstep", t0=300.0, phase_s=1.2, launch_before=1.0, after=1.0)
     rt_on.summary["rerun"] = {"monitor": {"cpu_run_s": 0.35}, "error": None}
     rt_on.summary["deadline"] = dict(rt_on.summary["deadline"], miss_rate=0.004)
-    f = {x.key: x for x in loop.rerun_figures(rt, ls, rt_on, ls_on, 2)}
-    assert set(f) == set(loop.RERUN_TARGETS)
+    f = {x.key: x for x in rerun.rerun_figures(rt, ls, rt_on, ls_on, 2)}
+    assert set(f) == set(rerun.RERUN_TARGETS)
     assert f["rerun_realtime_miss_rate"].target_value == pytest.approx(3 / 1750 + 0.005)
     assert f["rerun_realtime_miss_rate"].met is True  # 0.4 % against 0.17 % + 0.5 pp
     # 2.8 CPU-s off; on 2.8 + 0.35 in 3.5 s on 2 CPUs: 45 % against 40 % + 10 %
@@ -115,9 +115,9 @@ def test_bench_rerun_figures_on_canned_runs() -> None:
     assert f["rerun_lockstep_slowdown"].value == pytest.approx(1.2) and f["rerun_lockstep_slowdown"].met is True
     assert f["rerun_lockstep_rtf"].met is True
     ls_slow = canned_run("lockstep", t0=400.0, phase_s=1.5, launch_before=1.0, after=1.0)
-    f = {x.key: x for x in loop.rerun_figures(rt, ls, rt_on, ls_slow, 2)}
+    f = {x.key: x for x in rerun.rerun_figures(rt, ls, rt_on, ls_slow, 2)}
     assert f["rerun_lockstep_slowdown"].met is False and f["rerun_lockstep_rtf"].met is False
-    f = {x.key: x for x in loop.rerun_figures(rt, ls, None, None, 2)}
+    f = {x.key: x for x in rerun.rerun_figures(rt, ls, None, None, 2)}
     assert f["rerun_realtime_miss_rate"].met is False  # not run: not met
 
 

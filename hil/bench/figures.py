@@ -1,0 +1,140 @@
+"""The bench's figures: each beside its target, judged, printed in one table, written as JSON.
+
+`TARGETS` holds the realtime and lockstep runs' figures (their JSON keys, in the order printed); the
+`--rerun` and `--load` figures have their own tables (`hil.bench.rerun`, `hil.bench.load`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from rich.table import Table
+
+RELEASE_VS_CYCLICTEST = 3.0  # the supervisor's release lateness p99 <= this x cyclictest's p99
+
+
+@dataclass(frozen=True)
+class Target:
+    op: str | None  # "<=", ">=", or None: a reference figure, or no target
+    value: float | None
+    text: str
+    unit: str
+
+
+# The figures, keyed as in the JSON (other tools read these keys), in the order printed.
+TARGETS: dict[str, Target] = {
+    "realtime_miss_rate": Target("<=", 0.01, "<= 1% (aim 0.1%)", "fraction of cycles"),
+    "realtime_latency_p50_us": Target("<=", 300.0, "<= 300 us", "us"),
+    "realtime_latency_p99_us": Target("<=", 800.0, "<= 800 us", "us"),
+    "release_lateness_p99_us": Target("<=", None, f"<= {RELEASE_VS_CYCLICTEST:g}x cyclictest_p99_us", "us"),
+    "cyclictest_p99_us": Target(None, None, "(reference)", "us"),
+    "stack_cpu_fraction": Target("<=", 0.30, "<= 30% of the machine (aim 15%)", "fraction of all CPUs"),
+    "lockstep_rtf": Target(">=", 3.0, ">= 3x (aim 6x)", "x real time"),
+    "startup_s": Target("<=", 1.5, "<= 1.5 s", "s"),
+    "lockstep_wall_s": Target("<=", 3.0, "<= 3 s", "s"),
+}
+NO_TARGET = Target(None, None, "none", "")
+
+
+def judge(value: float | None, op: str | None, target: float | None) -> bool | None:
+    """Whether `value` meets `op target`; None when there is nothing to judge."""
+    if value is None or op is None or target is None:
+        return None
+    return bool(value <= target) if op == "<=" else bool(value >= target)
+
+
+@dataclass
+class Figure:
+    key: str
+    label: str
+    value: float | None
+    text: str  # the figure as printed, with its context
+    target: Target
+    target_value: float | None = None  # defaults to target.value
+    target_text: str | None = None  # defaults to target.text
+    met: bool | None = None
+    why: str = ""  # printed beside the verdict
+
+    def to_json(self) -> dict:
+        return {"value": self.value, "target": self.target_text or self.target.text,
+                "target_value": self.target_value, "met": self.met, "unit": self.target.unit,
+                **({"note": self.why} if self.why else {})}
+
+
+def figure(key: str, label: str, value: float | None, text: str, *, target: Target | None = None,
+           target_value: float | None = None, target_text: str | None = None, failed: str | None = None,
+           met: bool | None = None, why: str = "", judged: bool = True) -> Figure:
+    """A figure judged against its target. `failed`: the run it comes from did not complete, so the
+    target is not met whatever the value. `judged=False`: no verdict (met stays None)."""
+    t = target or TARGETS[key]
+    tv = t.value if target_value is None else target_value
+    if judged and met is None:
+        met = judge(value, t.op, tv)
+    if failed and t.op is not None and judged:
+        met, why = False, failed if not why else f"{why}; {failed}"
+    return Figure(key, label, value, text, t, tv, target_text, met if judged else None, why)
+
+
+def pct(values: list[float] | list[int]) -> dict[str, float | None]:
+    import numpy as np
+
+    from hil.node import percentiles  # the stack's own percentiles, so that the two compare
+
+    return percentiles(np.asarray(values, dtype=float))
+
+
+def pc_text(x: float | None, digits: int = 0) -> str:
+    return "-" if x is None else f"{x * 100:.{digits}f}%"
+
+
+def us_text(v: float | None) -> str:
+    if v is None:
+        return "-"
+    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.1f}"
+
+
+def sched_text(s: dict | None) -> str:
+    if not s:
+        return "-"
+    cpu = f" cpu{s['cpu']}" if s.get("cpu") is not None else ""
+    if s.get("policy") == "SCHED_FIFO":
+        return f"FIFO {s.get('priority')}{cpu}"
+    txt = f"OTHER nice {s.get('nice', 0)}{cpu}"
+    return txt + (" (FIFO refused)" if s.get("fifo_refused") else "")
+
+
+def _verdict(f: Figure) -> str:
+    if f.target.op is None:
+        return "-" if not f.why else f.why
+    v = "n/a" if f.met is None else ("yes" if f.met else "NO")
+    return v + (f" ({f.why})" if f.why else "")
+
+
+FIGURES_CAPTION = (
+    "torque latency: SYNC to TORQUE_CMD complete; joint wake lateness: SYNC arrival to handling (what a "
+    "joint controller records as its lateness, arrival to compute, is always 0); release lateness: the "
+    "supervisor's timer due to SYNC sent; cyclictest: same period and scheduling as the supervisor, its "
+    "wake-ups within the realtime run phase; stack CPU: every node's, the bus tap's and the launcher's CPU "
+    "time in the run phase / (run-phase wall x nproc); real-time factor: cycles x period / run-phase wall.")
+
+
+def figures_table(figs: list[Figure], title: str, extra: list[tuple[str, str]] = ()) -> Table:
+    t = Table(title=title, title_justify="left", caption=FIGURES_CAPTION, caption_justify="left", expand=True)
+    t.add_column("measurement", overflow="fold", ratio=9)
+    t.add_column("figure", overflow="fold", ratio=11)
+    t.add_column("target", overflow="fold", ratio=6)
+    t.add_column("met", overflow="fold", ratio=4)
+    for f in figs:
+        t.add_row(f.label, f.text, f.target_text or f.target.text, _verdict(f))
+    for label, text in extra:
+        t.add_row(label, text, "", "")
+    return t
+
+
+def result_json(figs: list[Figure], machine: dict, nodes: dict, extra: dict) -> dict:
+    out: dict = {"machine": machine}
+    for f in figs:
+        out[f.key] = f.to_json()
+    out["nodes"] = nodes
+    out.update(extra)
+    return out
