@@ -181,6 +181,9 @@ class SafetySection(_Strict):
     # The supervisor e-stops when a joint's reported position comes within this margin of its position
     # limit (the arm's joint_lower_rad / joint_upper_rad, configs/dd_arm2.toml); 0: at the limit itself.
     limit_margin_rad: PerJoint = Field(default_factory=lambda: [0.1] * 6)
+    # false: no e-stop on the joint limits at all (a test or a campaign about another detection puts this one
+    # out of its reach; the trajectory is still checked against the margin).
+    limit_estop: bool = True
     # The joint controllers' encoder plausibility checks (docs/faults.md, "Sensor and actuator faults").
     # A jump: the change of the per-cycle count step beyond this many counts, more than the joint can
     # accelerate in one cycle. None: 2 (torque_limit / J) T^2 counts plus 32 for quantization, plus

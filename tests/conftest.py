@@ -102,6 +102,42 @@ def is_realtime(args: list[str]) -> bool:
         return False
 
 
+DETECTIONS = ("watchdog", "heartbeat", "following_error", "limits", "encoder")
+
+
+def out_of_reach(*keep: str) -> dict:
+    """Config overrides that put every detection but those in `keep` out of a run's reach.
+
+    A test about one detection must not depend on which of two wins a race: on a loaded machine a joint
+    left without torque drifts into its following-error or joint-limit e-stop, the others' watchdogs
+    fire, a host stall ages a heartbeat. Each name is one detection of docs/faults.md:
+
+    * "watchdog": the joint controllers' safe state after `safety.watchdog_cycles` without a torque;
+    * "heartbeat": the supervisor's heartbeat timeout (`timing.heartbeat_timeout_s`; realtime: wall clock);
+    * "following_error": the supervisor's e-stop on |q_d - q|;
+    * "limits": the supervisor's e-stop near a joint limit;
+    * "encoder": the joint controllers' encoder jump and stuck checks.
+    """
+    unknown = set(keep) - set(DETECTIONS)
+    assert not unknown, f"out_of_reach: unknown detections {sorted(unknown)}; known: {DETECTIONS}"
+    from hil.config import load_config
+
+    n = len(load_config().safety.following_error_rad)  # the default arm's joints
+    over: dict = {}
+    if "watchdog" not in keep:
+        over["safety.watchdog_cycles"] = 100_000
+    if "heartbeat" not in keep:
+        over["timing.heartbeat_timeout_s"] = 60.0
+    if "following_error" not in keep:
+        over["safety.following_error_rad"] = [6.0] * n
+    if "limits" not in keep:
+        over["safety.limit_estop"] = False
+    if "encoder" not in keep:
+        over["safety.encoder_jump_counts"] = [10_000.0] * n
+        over["safety.encoder_stuck_cycles"] = 100_000
+    return over
+
+
 def _hil_command() -> list[str]:
     return [str(HIL)] if HIL.exists() else [sys.executable, "-m", "hil.cli"]
 

@@ -229,6 +229,16 @@ def test_ct_under_saturation_goes_unstable_and_the_limit_e_stop_stops_it_inside_
     assert not [e for e in si["events"] if e["kind"] == "limit"]
 
 
+def test_limit_estop_false_takes_the_joint_limit_stop_out(tmp_path: Path) -> None:
+    # The run that the limit e-stop stops above, with the stop switched off: no limit event, and the run
+    # goes on past the cycle it stopped in (a test about another detection puts this one out of reach).
+    _, with_stop = _sim(tmp_path, WIDE_FE + SAT)
+    (lim,) = [e for e in with_stop["events"] if e["kind"] == "limit"]
+    tr, s = _sim(tmp_path, WIDE_FE + "limit_estop = false\n" + SAT)
+    assert not [e for e in s["events"] if e["kind"] == "limit"] and not (tr["estop"] == 3).any()
+    assert _ran(tr) > lim["cycle"] + 1
+
+
 def test_without_a_margin_the_arm_leaves_its_limits_before_the_stop(tmp_path: Path) -> None:
     # The same run with joint limits of +-3.14 rad and no margin: the arm is past its limit before any stop
     # can see it; the margin is what keeps it inside.

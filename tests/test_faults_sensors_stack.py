@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import out_of_reach
 from conftest import run_diagnostics as _diag
 from test_stack import assert_equals_reference, decoded, of
 
@@ -147,17 +148,23 @@ def test_ct_saturation_stops_at_the_joint_limit_in_the_stack(stack_runner, tmp_p
 
 def test_sensor_faults_act_on_the_wall_clock_in_realtime(stack_runner, tmp_path: Path) -> None:
     # Realtime: the plant applies the faults to the cycles the DAC frames name, on the release schedule.
-    # A late encoder frame can move the detection by a cycle (the controller computes on a stale count), and
-    # start-up deadline misses on a loaded machine the first saturated cycle by a few (it was 3 once, in
-    # a full parallel suite; 0-2 alone).
-    faults = [{"kind": "encoder_glitch", "joint": 1, "at_cycle": 100, "cycles": 1, "counts": 300},
+    # A late encoder frame moves the detection by a cycle (the controller computes on a stale count), so
+    # the glitch lasts 3 cycles: however late the frames, the controller reads one of them, and the
+    # detection falls within them or just after. Start-up deadline misses (hold: code 0) put off the first
+    # saturated cycle by as many cycles as they last, on a loaded machine: the test asks for the cycle
+    # that the plant's own torques say, not a number. Every other detection is out of reach.
+    faults = [{"kind": "encoder_glitch", "joint": 1, "at_cycle": 100, "cycles": 3, "counts": 300},
               {"kind": "amp_saturation", "joint": 1, "limit_nm": 20.0}]
     out = tmp_path / "rt"
-    rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.4, "faults": faults}, out, mode="realtime")
+    rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.4, **out_of_reach("encoder"), "faults": faults},
+                         out, mode="realtime")
     assert rc == 1 and s is not None, _diag(out)
     glitch, amp = s["faults"]
-    assert glitch["detection"] == "direct" and 100 <= glitch["detected_cycle"] <= 102
+    assert glitch["detection"] == "direct" and 100 <= glitch["detected_cycle"] <= 103, glitch
     assert glitch["stopped_at_cycle"] == glitch["detected_cycle"] and "e-stop" in glitch["reaction"]
-    assert amp["detection"] == "direct" and s["saturation"]["joints"]["joint_1"]["first_cycle"] <= 5
+    tau = np.load(out / "traces.npz")["tau_cmd"][:, 0]  # the plant's torque, clipped at the amplifier's limit
+    limited = np.flatnonzero(np.abs(tau) == 20.0)
+    assert amp["detection"] == "direct" and limited.size
+    assert s["saturation"]["joints"]["joint_1"]["first_cycle"] == int(limited[0])
     frames = decoded(out)
     assert any(code == 16 for code, *_ in _emcy(frames, "JOINT_1"))

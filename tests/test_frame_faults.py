@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import out_of_reach
 from conftest import run_diagnostics as _diag
 
 from hil.bus.codec import Codec, FrameError
@@ -357,19 +358,20 @@ def test_realtime_torques_corrupted_and_dropped(stack_runner, tmp_path: Path) ->
     faults = [{"kind": "corrupt", "frames": ["TORQUE_CMD"], "at_cycle": 10, "cycles": 3},
               {"kind": "drop", "frames": ["TORQUE_CMD"], "at_cycle": 20, "cycles": 3}]
     rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.4, "run.period_s": 0.01, "plant.substeps": 12,
-                          "faults": faults}, out, mode="realtime")
+                          **out_of_reach(), "faults": faults}, out, mode="realtime")
     assert rc == 0 and s is not None, _diag(out)
     rows, bad = bus_log(out)
     assert bad == 3
     torques = torque_cycles(rows)
     assert not {10, 11, 12, 20, 21, 22} & set(torques) and {9, 13, 19, 23} <= set(torques)
     # Each joint controller reports each bad torque (of the cycle it computed last: the payload's own
-    # cycle cannot be trusted; a frame come past its deadline may find the next cycle computed).
+    # cycle cannot be trusted; a frame come past its deadline may find a later cycle computed, as many
+    # cycles later as a host stall lasts, but not past the next torque it takes).
     bad_torques = [c for n, c, _ in emcy(rows, EMCY_BAD) if n.startswith("EMCY_JOINT")]
-    assert len(bad_torques) == 18 and set(bad_torques) <= {10, 11, 12, 13} and 10 in bad_torques
+    assert len(bad_torques) == 18 and set(bad_torques) <= set(range(10, 20)), bad_torques
     tr = trace.load(out / trace.TRACES_FILE)
     assert tr["miss"][10:13].all() and tr["miss"][20:23].all()
-    assert np.all(tr["torque_rx"][10] == INVALID)
+    assert ((tr["torque_rx"][10:13] & (LOST | INVALID)) != 0).all()  # none taken: bad, or (late) lost
     recs = {r["kind"]: r for r in s["faults"]}
     assert recs["corrupt"]["detected_cycle"] == 10 and recs["corrupt"]["detection_latency_cycles"] == 0
     assert recs["drop"]["dropped"] == 3 and recs["drop"]["detected_cycle"] == 20

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ROOT, _hil_command, kill_group, skip_or_fail, wait_for_syncs
+from conftest import ROOT, _hil_command, kill_group, out_of_reach, skip_or_fail, wait_for_syncs
 from conftest import run_diagnostics as _diag
 
 from hil.config import load_config
@@ -251,7 +251,9 @@ def _run_and_kill(stack_runner, tmp_path: Path, name: str, victims: list[tuple[s
     from test_stack import shell_processes
 
     out = tmp_path / name
-    config = stack_runner.config({"run.trajectory": "step", "trajectory.step_duration_s": seconds}, out)
+    # The watchdogs stop the run once joint_3 is dead; no other detection may stop it first (docs/faults.md).
+    config = stack_runner.config({"run.trajectory": "step", "trajectory.step_duration_s": seconds,
+                                  **out_of_reach("watchdog")}, out)
     with open(tmp_path / f"{name}.stdout.txt", "w") as log:
         proc = stack_runner.popen(stack_runner.args(config, out, mode="realtime", rerun="save"), stdout=log,
                                   stderr=subprocess.STDOUT, env=ENV)

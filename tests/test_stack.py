@@ -16,8 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import out_of_reach, wait_for_syncs
 from conftest import run_diagnostics as _diag
-from conftest import wait_for_syncs
 
 from hil.bus.codec import Codec
 from hil.bus.log import read_log
@@ -251,7 +251,9 @@ def test_single_group_filtering_equals_reference(stack_runner, tmp_path: Path) -
 
 def test_realtime_run_reports_deadlines(stack_runner, tmp_path: Path) -> None:
     out = tmp_path / "rt"
-    rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.5}, out, mode="realtime")
+    # About what is reported, whatever the machine's speed: no detection can stop it (a 2 ms realtime run on
+    # a loaded 2-core VM misses many deadlines, and a long run of misses would trip the watchdogs).
+    rc, s = stack_runner({**STEP, "trajectory.step_duration_s": 0.5, **out_of_reach()}, out, mode="realtime")
     assert rc == 0, _diag(out)
     n = 251
     assert s["mode"] == "realtime" and s["cycles"] == n and s["exit"]["status"] == 0
@@ -286,7 +288,9 @@ def test_realtime_slow_dynamics_misses_and_applies_policy(stack_runner, tmp_path
     # 1000 +- 100 us of compute against the 1000 us deadline. 12 RK4 substeps keep the plant stable.
     over = {**STEP, "trajectory.step_duration_s": 0.3, "run.period_s": 0.01, "plant.substeps": 12,
             "timing.compute_model": "modeled", "timing.dynamics_compute_us": 1000.0,
-            "timing.dynamics_jitter_us": 100.0, "controller.miss_policy": "zero"}
+            "timing.dynamics_jitter_us": 100.0, "controller.miss_policy": "zero",
+            # Zero torque in the missed cycles lets joint 3 fall under gravity: no e-stop may end the run early.
+            **out_of_reach()}
     rc, s = stack_runner(over, out, mode="realtime")
     assert rc == 0, _diag(out)
     n = 31
@@ -377,7 +381,11 @@ def test_killed_joint_controller_stops_the_stack_cleanly(stack_runner, tmp_path:
     # (EMCY 2); the supervisor e-stops on that and ends the run; the launcher, which left the dead node
     # to the supervisor first, stops the stack and names the node. A 10 ms period (8 ms deadline) so
     # that this shared 2-core VM keeps its deadlines until the kill.
-    over = {"run.period_s": 0.01, "plant.substeps": 12, "timing.deadline_us": 8000.0, "safety.watchdog_cycles": 20}
+    # Every other detection is out of reach: the following-error and limit e-stops (the arm drifts without
+    # torques), the encoder checks, and the heartbeat timeout (a host stall, or the dead node's silence,
+    # must not stop the run before the watchdogs do).
+    over = {"run.period_s": 0.01, "plant.substeps": 12, "timing.deadline_us": 8000.0,
+            **out_of_reach("watchdog"), "safety.watchdog_cycles": 20}
     rc, out, s = signal_joint_mid_run(stack_runner, tmp_path, "killed", over, "joint_3", signal.SIGKILL)
     assert rc == 1, _diag(out)
     assert s["exit"]["status"] == 1
@@ -404,7 +412,8 @@ def test_killed_joint_controller_stops_the_stack_cleanly(stack_runner, tmp_path:
 
 
 def test_ctrl_c_takes_the_stack_down_and_keeps_the_record(stack_runner, tmp_path: Path) -> None:
-    rc, out, s = signal_joint_mid_run(stack_runner, tmp_path, "interrupted", {}, "launcher", signal.SIGINT)
+    rc, out, s = signal_joint_mid_run(stack_runner, tmp_path, "interrupted", out_of_reach(), "launcher",
+                                      signal.SIGINT)
     assert rc == 130, _diag(out)
     assert s["exit"]["reason"] == "interrupted" and s["complete"] is False
     assert not shell_processes(out)  # no orphan
@@ -421,11 +430,12 @@ def test_ctrl_c_takes_the_stack_down_and_keeps_the_record(stack_runner, tmp_path
 def test_hung_joint_controller_faults_the_run(stack_runner, tmp_path: Path) -> None:
     # SIGSTOP: the process lives but goes silent. The supervisor notices the missing heartbeats,
     # stops the run as FAULT and exits 1; the launcher escalates SIGTERM -> SIGKILL on the hung node.
-    # The other controllers' watchdogs (no torque without joint_2's state) and the following-error
-    # e-stop (the arm drifts meanwhile) are set out of reach: this test is about the heartbeat.
+    # Every other detection is set out of reach: the other controllers' watchdogs (no torque without
+    # joint_2's state), the following-error and joint-limit e-stops (the arm drifts meanwhile: a limit
+    # e-stop once came first, at cycle 728, in a fresh-clone CI run) and the encoder checks. This test
+    # is about the heartbeat.
     rc, out, s = signal_joint_mid_run(stack_runner, tmp_path, "hung", {
-        "timing.heartbeat_timeout_s": 1.5, "safety.watchdog_cycles": 100000,
-        "safety.following_error_rad": [6.0] * 6}, "joint_2", signal.SIGSTOP)
+        **out_of_reach("heartbeat"), "timing.heartbeat_timeout_s": 1.5}, "joint_2", signal.SIGSTOP)
     assert rc == 1, _diag(out)
     assert "fault" in s["exit"]["reason"]
     pollers = s["idle_poll"]["pollers"]  # they spun from START to the run's end, and then went

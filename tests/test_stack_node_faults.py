@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import out_of_reach
 from conftest import run_diagnostics as _diag
 from test_stack import assert_equals_reference, assert_no_orphans, decoded, of
 
@@ -154,7 +155,7 @@ def test_restart_of_a_joint_controller_in_realtime(stack_runner, tmp_path: Path)
     # A 10 ms period (8 ms deadline) so that this shared 2-core VM keeps up.
     out = tmp_path / "rt_restart"
     over = {"run.trajectory": "step", "trajectory.step_duration_s": 3.0, "run.period_s": 0.01, "plant.substeps": 12,
-            "timing.deadline_us": 8000.0, "safety.on_node_loss": "continue",
+            "timing.deadline_us": 8000.0, "safety.on_node_loss": "continue", **out_of_reach(),
             "faults": [{"kind": "restart", "node": "joint_3", "at_s": 1.0, "delay_s": 0.3}]}
     rc, s = stack_runner(over, out, mode="realtime")
     assert rc == 0 and s is not None and s["exit"]["reason"] == "run complete", _diag(out)
@@ -182,7 +183,7 @@ def test_bus_off_of_the_supervisor_in_realtime_trips_the_sync_watchdog(stack_run
     # (EMCY 33) it releases SYNC again; the controllers' heartbeats now say FAULT, and it e-stops.
     out = tmp_path / "rt_sup_bus_off"
     over = {"run.trajectory": "step", "trajectory.step_duration_s": 3.0, "run.period_s": 0.01, "plant.substeps": 12,
-            "timing.deadline_us": 8000.0, "safety.watchdog_cycles": 20,
+            "timing.deadline_us": 8000.0, **out_of_reach("watchdog"), "safety.watchdog_cycles": 20,
             "faults": [{"kind": "bus_off", "node": "supervisor", "at_s": 1.0, "duration_s": 0.5}]}
     rc, s = stack_runner(over, out, mode="realtime")
     assert rc == 1 and s is not None and "safe state" in s["exit"]["reason"], _diag(out)
@@ -208,7 +209,7 @@ def test_hang_of_the_coprocessor_in_realtime(stack_runner, tmp_path: Path) -> No
     # goes on and completes once the torques are back.
     out = tmp_path / "rt_hang"
     over = {"run.trajectory": "step", "trajectory.step_duration_s": 3.0, "run.period_s": 0.01, "plant.substeps": 12,
-            "timing.deadline_us": 8000.0,
+            "timing.deadline_us": 8000.0, **out_of_reach(),
             "faults": [{"kind": "hang", "node": "dynamics", "at_s": 1.0, "duration_s": 0.3}]}
     rc, s = stack_runner(over, out, mode="realtime")
     assert rc == 0 and s is not None and s["exit"]["reason"] == "run complete", _diag(out)

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import kill_group, run_diagnostics, wait_for_syncs
+from conftest import kill_group, out_of_reach, run_diagnostics, wait_for_syncs
 from test_stack import NODES, STEP, decoded, of, shell_processes
 
 from hil.bus.log import read_log
@@ -26,13 +26,22 @@ pytestmark = pytest.mark.stack
 def test_a_sigkilled_launcher_leaves_no_orphan(stack_runner, tmp_path: Path, mode: str) -> None:
     out = tmp_path / mode
     # Realtime with idle pollers (whatever the machine's cpuidle driver): they too must not outlive it.
-    config = stack_runner.config({**STEP, "trajectory.step_duration_s": 30.0, "timing.idle_pollers": True}, out)
+    # No detection may end the run before the launcher is killed (conftest.out_of_reach).
+    config = stack_runner.config({**STEP, "trajectory.step_duration_s": 30.0, "timing.idle_pollers": True,
+                                  **out_of_reach()}, out)
     with open(tmp_path / f"{mode}.stdout.txt", "w") as log:
         proc = stack_runner.popen(stack_runner.args(config, out, mode=mode), stdout=log, stderr=subprocess.STDOUT)
         try:
             wait_for_syncs(proc, out, 20, time.monotonic() + 120)  # until the run is under way
-            children = shell_processes(out)
-            assert {args[1] for args in children.values()} == {*NODES, "bus_tap", *([POLLER] * (mode == "realtime"))}
+            # Every row by its title: a moment's retry, where a loaded machine shows a child half-way through
+            # setting its title, or the idle pollers (started at START) not yet up.
+            want, until = {*NODES, "bus_tap", *([POLLER] * (mode == "realtime"))}, time.monotonic() + 5.0
+            while True:
+                children = shell_processes(out)
+                if {args[1] for args in children.values()} == want or time.monotonic() > until:
+                    break
+                time.sleep(0.1)
+            assert {args[1] for args in children.values()} == want, children
             proc.send_signal(signal.SIGKILL)  # the launcher alone
             assert proc.wait(10) == -signal.SIGKILL
             t_give_up = time.monotonic() + 60

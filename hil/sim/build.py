@@ -124,8 +124,8 @@ def build_node(role: str, cfg: RunConfig, arm: ArmModel, traj: Trajectory, codec
     n_cycles = traj.n_steps
     codec = codec or default_codec()
     if role == "supervisor":
-        return Supervisor(cfg, traj, node_names(arm.n), codec, [int(c) for c in arm.encoder_counts],
-                          (arm.q_lower.tolist(), arm.q_upper.tolist()))
+        limits = (arm.q_lower.tolist(), arm.q_upper.tolist()) if cfg.safety.limit_estop else None
+        return Supervisor(cfg, traj, node_names(arm.n), codec, [int(c) for c in arm.encoder_counts], limits)
     if role == "dynamics":
         return Dynamics(cfg, arm, n_cycles, make_timeline(cfg, arm.n, codec, n_cycles), codec)
     if role == "plant":
