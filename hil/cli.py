@@ -114,7 +114,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
         return bench_dynamics()
     from hil.bench.loop import main as bench_loop
 
-    return bench_loop(json_path=args.json, load=args.load, rerun=args.rerun)
+    return bench_loop(json_path=args.json, load=args.load, rerun=args.rerun,
+                      **({"pairs": args.pairs} if args.pairs is not None else {}))
+
+
+def _pairs(text: str) -> int:
+    """`--pairs N`: a whole number, at least 1 (argparse then names the option in its usage error)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"{n}: must be at least 1")
+    return n
 
 
 def cmd_experiment(args: argparse.Namespace) -> int:
@@ -183,6 +195,10 @@ def parser() -> argparse.ArgumentParser:
                    "recording on (hil run --rerun save), each figure against its run with Rerun off (rerun_ keys)")
     b.add_argument("--load", action="store_true", help="loop: one more realtime run beside a CPU hog (one busy "
                    "loop per CPU), to show how the scheduling degrades")
+    b.add_argument("--pairs", type=_pairs, default=None, metavar="N", help="loop: N pairs (at least 1; default 3) "
+                   "of the raw-socket probe then the stack, realtime and lockstep; the figures are medians over "
+                   "the pairs, and the stack is judged against the probe (cpu_vs_probe, latency_p50_vs_probe, "
+                   "lockstep_vs_probe)")
     b.set_defaults(fn=cmd_bench)
     return p
 

@@ -6,7 +6,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import dataclasses
+from dataclasses import dataclass, field
 
 from rich.table import Table
 
@@ -54,11 +55,13 @@ class Figure:
     target_text: str | None = None  # defaults to target.text
     met: bool | None = None
     why: str = ""  # printed beside the verdict
+    failure: str | None = None  # the run it comes from did not complete: why (then met is False)
+    extra: dict = field(default_factory=dict)  # more JSON beside the value (a median's pairs and spread)
 
     def to_json(self) -> dict:
         return {"value": self.value, "target": self.target_text or self.target.text,
                 "target_value": self.target_value, "met": self.met, "unit": self.target.unit,
-                **({"note": self.why} if self.why else {})}
+                **({"note": self.why} if self.why else {}), **self.extra}
 
 
 def figure(key: str, label: str, value: float | None, text: str, *, target: Target | None = None,
@@ -70,9 +73,42 @@ def figure(key: str, label: str, value: float | None, text: str, *, target: Targ
     tv = t.value if target_value is None else target_value
     if judged and met is None:
         met = judge(value, t.op, tv)
+    failure = None
     if failed and t.op is not None and judged:
-        met, why = False, failed if not why else f"{why}; {failed}"
-    return Figure(key, label, value, text, t, tv, target_text, met if judged else None, why)
+        met, why, failure = False, failed if not why else f"{why}; {failed}", failed
+    return Figure(key, label, value, text, t, tv, target_text, met if judged else None, why, failure)
+
+
+def median_index(values: list[float | None]) -> int | None:
+    """The index of the (lower) median of the values that are not None: an actual pair's; None if none."""
+    valued = sorted((v, i) for i, v in enumerate(values) if v is not None)
+    return valued[(len(valued) - 1) // 2][1] if valued else None
+
+
+def median_figure(figs: list[Figure]) -> Figure:
+    """One figure from the same figure of several pairs of runs: the median pair's (for an even number,
+    the lower of the two middle ones), so that its value, text, target and verdict are those of one run.
+    Its text and JSON add the spread; a pair whose run failed fails it too."""
+    if len(figs) == 1:
+        return figs[0]
+    i = median_index([f.value for f in figs])
+    m = figs[0 if i is None else i]
+    out = dataclasses.replace(m, extra=dict(m.extra))
+    values = [f.value for f in figs]
+    have = [v for v in values if v is not None]
+    if have:
+        lo, hi = min(have), max(have)
+        some = f" ({len(have)} with a figure)" if len(have) < len(figs) else ""
+        out.text = (f"{m.text}; the median of {len(figs)} pairs{some} (pair {(i or 0) + 1}); "
+                    f"range {value_text(lo, m.target.unit)} to {value_text(hi, m.target.unit)}")
+        out.extra.update(pairs=values, min=lo, max=hi)
+    failures = [f"pair {k}: {f.failure}" for k, f in enumerate(figs, 1) if f.failure]
+    if failures and out.met is not None:  # judged (a figure without a verdict keeps none)
+        own = m.why[: -len(m.failure)].rstrip("; ") if m.failure and m.why.endswith(m.failure) else m.why
+        out.met = False
+        out.why = "; ".join([*([own] if own else []), *failures])
+        out.failure = "; ".join(failures)
+    return out
 
 
 def pct(values: list[float] | list[int]) -> dict[str, float | None]:
@@ -91,6 +127,21 @@ def us_text(v: float | None) -> str:
     if v is None:
         return "-"
     return f"{v:.0f}" if abs(v) >= 100 else f"{v:.1f}"
+
+
+def value_text(v: float | None, unit: str) -> str:
+    """A figure's value alone, as its unit prints it."""
+    if v is None:
+        return "-"
+    if unit.startswith("fraction"):
+        return pc_text(v, 2 if unit == "fraction of cycles" else 1)
+    if unit == "us":
+        return f"{us_text(v)} us"
+    if unit.startswith("x"):
+        return f"{v:.2f}x"
+    if unit == "s":
+        return f"{v:.2f} s"
+    return f"{v:.3g}"
 
 
 def sched_text(s: dict | None) -> str:
@@ -115,7 +166,9 @@ FIGURES_CAPTION = (
     "joint controller records as its lateness, arrival to compute, is always 0); release lateness: the "
     "supervisor's timer due to SYNC sent; cyclictest: same period and scheduling as the supervisor, its "
     "wake-ups within the realtime run phase; stack CPU: every node's, the bus tap's and the launcher's CPU "
-    "time in the run phase / (run-phase wall x nproc); real-time factor: cycles x period / run-phase wall.")
+    "time in the run phase / (run-phase wall x nproc); real-time factor: cycles x period / run-phase wall; "
+    "against the probe: the stack's figure / the raw-socket probe's (hil.bench.probe) run just before it, the "
+    "median over the pairs of each pair's ratio.")
 
 
 def figures_table(figs: list[Figure], title: str, extra: list[tuple[str, str]] = ()) -> Table:
