@@ -18,7 +18,7 @@ import pytest
 from conftest import realtime_slot
 from rich.console import Console
 
-from hil.bench import cyclictest, figures, load, loop, machine, realtime, runs
+from hil.bench import cyclictest, figures, floor, load, loop, machine, realtime, runs
 
 PERIOD = 0.002
 T0, T1 = 100.0, 103.5  # the canned realtime run phase, CLOCK_MONOTONIC
@@ -107,7 +107,7 @@ def test_parse_cyclictest_nothing() -> None:
 
 
 def test_bench_never_installs(monkeypatch: pytest.MonkeyPatch) -> None:
-    for mod in (cyclictest, figures, load, loop, machine, realtime, runs):
+    for mod in (cyclictest, figures, floor, load, loop, machine, realtime, runs):
         assert "apt-get" not in inspect.getsource(mod), mod.__name__
     monkeypatch.setenv("PATH", "/nonexistent")
     exe, why = cyclictest.find_cyclictest()
@@ -334,15 +334,211 @@ def test_cpu_hog_is_killed_on_error() -> None:
             os.kill(p.pid, 0)
 
 
+# --- against the probe, over pairs ----------------------------------------------------------------------
+
+
+def canned_probe(mode: str = "realtime", cpu: float = 0.25, p50: float = 200.0, rtf: float = 5.0,
+                 seen: int = 1750, rc: int = 0) -> floor.ProbeRun:
+    """What hil.bench.probe writes, reduced to the keys the bench reads."""
+    fig = {"mode": mode, "cycles": 1750, "with_tap_cpu_fraction": cpu, "nodes_cpu_fraction": cpu * 0.8,
+           "torque_latency_p50_us": p50, "torque_latency_p99_us": p50 * 2, "torques_seen": seen, "rtf": rtf,
+           "cpu_per_cycle_us": {"supervisor": 20.0}}
+    return floor.ProbeRun(mode, Path(f"/tmp/canned/probe-{mode}.json"), 1750, rc=rc, fig=fig, wall_s=4.0)
+
+
+def canned_pair(k: int, probe_cpu: float = 0.25, probe_p50: float = 200.0, probe_rtf: float = 5.0,
+                p50: float = 250.0, ls_phase_s: float = 1.0) -> floor.Pair:
+    rt = canned_run("realtime", t0=100.0 * k)
+    rt.summary["deadline"]["torque_latency_us"]["p50"] = p50
+    ls = canned_run("lockstep", t0=100.0 * k + 50.0, phase_s=ls_phase_s, launch_before=1.0, after=0.5)
+    return floor.Pair(k, canned_probe("realtime", cpu=probe_cpu, p50=probe_p50), rt,
+                      canned_cyclictest(t_base=100.0 * k - 2.0), "ok", canned_probe("lockstep", rtf=probe_rtf), ls)
+
+
+def evaluate_pairs(pairs: list[floor.Pair], lo: runs.StackRun | None = None) -> tuple[dict[str, figures.Figure],
+                                                                                      list[dict]]:
+    figs, _, records = loop.evaluate_pairs(pairs, lo, FIFO80, 2)
+    return {f.key: f for f in figs}, records
+
+
+def test_floor_targets_as_specified() -> None:
+    t = floor.FLOOR_TARGETS
+    assert set(t) == {"cpu_vs_probe", "latency_p50_vs_probe", "lockstep_vs_probe", "probe_cpu_fraction",
+                      "probe_latency_p50_us", "probe_lockstep_rtf"}
+    assert (t["cpu_vs_probe"].op, t["cpu_vs_probe"].value) == ("<=", 1.5)
+    assert (t["latency_p50_vs_probe"].op, t["latency_p50_vs_probe"].value) == ("<=", 1.5)
+    assert (t["lockstep_vs_probe"].op, t["lockstep_vs_probe"].value) == (">=", 0.6)
+    assert all(t[k].op is None for k in ("probe_cpu_fraction", "probe_latency_p50_us", "probe_lockstep_rtf"))
+    assert floor.DEFAULT_PAIRS == 3
+
+
+def test_ratios_of_one_pair() -> None:
+    f, records = evaluate_pairs([canned_pair(1)])
+    # stack: 2.8 CPU-s in 3.5 s on 2 CPUs = 40 %; torque p50 250 us; lockstep 1750 x 2 ms in 1.0 s = 3.5x
+    assert f["cpu_vs_probe"].value == pytest.approx(0.40 / 0.25) and f["cpu_vs_probe"].met is False
+    assert f["latency_p50_vs_probe"].value == pytest.approx(250.0 / 200.0) and f["latency_p50_vs_probe"].met is True
+    assert f["lockstep_vs_probe"].value == pytest.approx(3.5 / 5.0) and f["lockstep_vs_probe"].met is True
+    assert f["probe_cpu_fraction"].value == 0.25 and f["probe_cpu_fraction"].met is None
+    assert f["probe_latency_p50_us"].value == 200.0 and f["probe_lockstep_rtf"].value == 5.0
+    assert "stack 40.0%, probe 25.0%" in f["cpu_vs_probe"].text
+    # one pair: the stack's figures are that pair's, as a single run's were
+    one = canned_pair(1)
+    alone = evaluate(one.rt, one.ls, cyc=one.cyc)
+    assert f["realtime_latency_p50_us"].value == alone["realtime_latency_p50_us"].value == 250.0
+    assert f["stack_cpu_fraction"].text == alone["stack_cpu_fraction"].text
+    assert "pairs" not in f["stack_cpu_fraction"].to_json()
+    (rec,) = records
+    assert rec["pair"] == 1 and rec["failures"] == {}
+    assert rec["stack_cpu_fraction"] == pytest.approx(0.4) and rec["probe_cpu_fraction"] == 0.25
+    assert rec["realtime_latency_p50_us"] == 250.0 and rec["lockstep_rtf"] == pytest.approx(3.5)
+    assert rec["probe_realtime"]["torques_seen"] == 1750 and rec["probe_lockstep"]["rtf"] == 5.0
+
+
+def test_ratios_are_medians_of_the_pairs_ratios() -> None:
+    pairs = [canned_pair(1, probe_cpu=0.25, probe_p50=200.0, p50=250.0),
+             canned_pair(2, probe_cpu=0.20, probe_p50=250.0, p50=310.0, probe_rtf=4.0),
+             canned_pair(3, probe_cpu=0.32, probe_p50=140.0, p50=280.0, probe_rtf=7.0)]
+    f, records = evaluate_pairs(pairs)
+    # cpu: 0.4 / (0.25, 0.20, 0.32) = 1.6, 2.0, 1.25: median 1.6
+    assert [r["cpu_vs_probe"] for r in records] == pytest.approx([1.6, 2.0, 1.25])
+    assert f["cpu_vs_probe"].value == pytest.approx(1.6) and f["cpu_vs_probe"].met is False
+    assert f["cpu_vs_probe"].to_json()["min"] == pytest.approx(1.25)
+    assert f["cpu_vs_probe"].to_json()["max"] == pytest.approx(2.0)
+    assert "1.25x to 2.00x" in f["cpu_vs_probe"].text
+    # latency: 250/200, 310/250, 280/140 = 1.25, 1.24, 2.0: the median of the ratios (1.25), not the ratio of
+    # the medians (280 / 200 = 1.4)
+    assert f["latency_p50_vs_probe"].value == pytest.approx(1.25) and f["latency_p50_vs_probe"].met is True
+    # lockstep: 3.5 / (5, 4, 7) = 0.7, 0.875, 0.5: median 0.7
+    assert f["lockstep_vs_probe"].value == pytest.approx(0.7) and f["lockstep_vs_probe"].met is True
+    # the probe's own figures: the medians of its figures
+    assert f["probe_cpu_fraction"].value == 0.25 and f["probe_latency_p50_us"].value == 200.0
+    assert f["probe_lockstep_rtf"].value == 5.0
+    assert f["probe_cpu_fraction"].to_json()["pairs"] == [0.25, 0.20, 0.32]
+    # the stack's figures: the median pair's (latency p50: 250, 310, 280 -> pair 3's 280)
+    lat = f["realtime_latency_p50_us"]
+    assert lat.value == 280.0 and lat.met is True
+    assert lat.to_json()["pairs"] == [250.0, 310.0, 280.0]
+    assert (lat.to_json()["min"], lat.to_json()["max"]) == (250.0, 310.0)
+    assert "the median of 3 pairs (pair 3); range 250 us to 310 us" in lat.text
+
+
+def test_an_even_number_of_pairs() -> None:
+    pairs = [canned_pair(1, probe_cpu=0.25, p50=250.0), canned_pair(2, probe_cpu=0.20, p50=310.0)]
+    f, _ = evaluate_pairs(pairs)
+    assert f["cpu_vs_probe"].value == pytest.approx((1.6 + 2.0) / 2)  # statistics.median: the middle two's mean
+    assert f["realtime_latency_p50_us"].value == 250.0  # the lower middle pair's figure: an actual run's
+    assert figures.median_index([3.0, None, 1.0, 2.0]) == 3 and figures.median_index([None]) is None
+    assert figures.median_index([5.0, 1.0]) == 1
+
+
+def test_a_failed_pair_fails_the_medians() -> None:
+    bad = canned_pair(2)
+    bad.rt.rc = 1
+    bad.rt.summary["exit"] = {"status": 1, "reason": "joint_3 died"}
+    f, records = evaluate_pairs([canned_pair(1), bad, canned_pair(3)])
+    assert f["realtime_miss_rate"].met is False
+    assert "pair 2: hil run exited 1: joint_3 died" in f["realtime_miss_rate"].why
+    assert f["cpu_vs_probe"].met is False and "pair 2" in f["cpu_vs_probe"].why
+    assert f["latency_p50_vs_probe"].met is False
+    assert f["lockstep_vs_probe"].met is True  # its lockstep runs and probes all completed
+    assert "cpu_vs_probe" in records[1]["failures"] and "lockstep_vs_probe" not in records[1]["failures"]
+
+
+def test_a_failed_probe_fails_its_ratio() -> None:
+    pair = canned_pair(1)
+    pair.probe_ls = canned_probe("lockstep", seen=1200)  # frames lost: not every cycle went round
+    pair.probe_rt = floor.ProbeRun("realtime", Path("/tmp/canned/p.json"), 1750, rc=1)
+    f, records = evaluate_pairs([pair])
+    assert f["cpu_vs_probe"].value is None and f["cpu_vs_probe"].met is False
+    assert "probe realtime: the probe exited 1" in f["cpu_vs_probe"].why
+    assert f["probe_cpu_fraction"].value is None and "exited 1" in f["probe_cpu_fraction"].why
+    assert f["lockstep_vs_probe"].met is False and "1200 of 1750 TORQUE_CMD" in f["lockstep_vs_probe"].why
+    assert f["probe_lockstep_rtf"].met is None  # a reference: no verdict, but the failure is said
+    assert "1200 of 1750" in f["probe_lockstep_rtf"].why
+    assert records[0]["cpu_vs_probe"] is None
+    assert floor.ratio(1.0, None) is None and floor.ratio(1.0, 0.0) is None and floor.ratio(3.0, 2.0) == 1.5
+
+
+def test_json_has_the_probe_keys() -> None:
+    pairs = [canned_pair(1), canned_pair(2, probe_cpu=0.2), canned_pair(3, probe_cpu=0.32)]
+    figs, _, records = loop.evaluate_pairs(pairs, canned_run(), FIFO80, 2)
+    doc = json.loads(json.dumps(figures.result_json(figs, {"nproc": 2}, {}, {"probe_pairs": records}),
+                                default=float))
+    for key in floor.FLOOR_TARGETS:
+        e = doc[key]
+        assert {"value", "target", "target_value", "met", "unit", "pairs", "min", "max"} <= set(e), key
+        assert isinstance(e["value"], float) and e["value"] > 0 and len(e["pairs"]) == 3, key
+    for key in [*figures.TARGETS, *load.LOADED_KEYS]:  # the existing keys stay
+        assert {"value", "target", "target_value", "met", "unit"} <= set(doc[key]), key
+    assert [p["pair"] for p in doc["probe_pairs"]] == [1, 2, 3]
+    for p in doc["probe_pairs"]:
+        assert {"stack_cpu_fraction", "probe_cpu_fraction", "cpu_vs_probe", "realtime_latency_p50_us",
+                "probe_latency_p50_us", "latency_p50_vs_probe", "lockstep_rtf", "probe_lockstep_rtf",
+                "lockstep_vs_probe", "failures", "probe_realtime", "probe_lockstep", "runs"} <= set(p)
+        assert set(p["runs"]) == {"probe_realtime", "realtime", "probe_lockstep", "lockstep"}
+
+
+def test_probe_run_failure() -> None:
+    assert canned_probe().failure is None
+    assert "exited 2" in canned_probe(rc=2).failure
+    assert "0 of 1750" in canned_probe(seen=0).failure
+    assert canned_probe(seen=1740).failure is None  # realtime: a few cycles lost to a late torque
+    assert "1740 of 1750" in canned_probe("lockstep", seen=1740).failure  # lockstep: every cycle goes round
+    assert floor.ProbeRun("lockstep", Path("/x.json"), 10, error="cannot start the probe: x").failure.startswith(
+        "cannot start")
+    assert [floor.Pair(k).suffix for k in (1, 2, 3)] == ["", "-2", "-3"]
+
+
+def _printed_pairs(width: int) -> str:
+    pairs = [canned_pair(1), canned_pair(2, probe_cpu=0.2), canned_pair(3, probe_cpu=0.32)]
+    figs, _, records = loop.evaluate_pairs(pairs, None, FIFO80, 2)
+    con = Console(file=io.StringIO(), width=width, color_system=None)
+    shown: dict = {}
+    for p in pairs:
+        shown.update({f"probe realtime{p.suffix}": p.probe_rt, f"realtime{p.suffix}": p.rt})
+    loop.print_results(con, "hil bench loop: CT3 on T1, 3 pairs", figs, realtime.node_figures(pairs[0].rt), shown,
+                       records, "the realtime run phase of pair 1 (median CPU)")
+    return con.file.getvalue()  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("width", [80, 100])
+def test_pair_tables_are_not_cut(width: int) -> None:
+    out = _printed_pairs(width)
+    assert "…" not in out
+    assert max(len(line) for line in out.splitlines()) <= width
+
+
+def test_printed_pair_rows() -> None:
+    out = _printed_pairs(250)
+    for text in ("against the probe: the stack's CPU / the probe's", "the probe: torque latency p50",
+                 "lockstep real-time factor, stack / probe", "<= 1.5x the probe's", ">= 0.6x the probe's",
+                 "pair by pair", "40.0% / 25.0%", "1.60", "median", "probe realtime-2: exit 0",
+                 "realtime-3 run: exit 0", "pair 1 (median CPU)"):
+        assert text in out, text
+
+
+def test_pairs_must_be_at_least_one(capsys: pytest.CaptureFixture[str]) -> None:
+    from hil.cli import main
+
+    for bad in ("0", "-1", "x"):
+        with pytest.raises(SystemExit) as exc:
+            main(["bench", "loop", "--pairs", bad])
+        assert exc.value.code == 2
+        assert "--pairs" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="--pairs 0"):
+        loop.main(pairs=0)
+
+
 # --- the real thing ---------------------------------------------------------------------------------
 
 
 @pytest.mark.stack
 def test_bench_loop_json(tmp_path: Path, private_netns: bool) -> None:
-    """`hil bench loop --json PATH` for real (about 25-35 s here): every figure present, none asserted."""
+    """`hil bench loop --pairs 1 --json PATH` for real (one pair: the probe and the stack, realtime and
+    lockstep; about 20-60 s here): every figure present, the probe's and the ratios positive, none asserted."""
     path = tmp_path / "bench.json"
-    with realtime_slot() as fd:  # its realtime run alone on the machine, as a user runs the bench
-        done = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "loop", "--json", str(path)],
+    with realtime_slot() as fd:  # its realtime runs alone on the machine, as a user runs the bench
+        done = subprocess.run([sys.executable, "-m", "hil.cli", "bench", "loop", "--pairs", "1", "--json", str(path)],
                               capture_output=True, text=True, timeout=240, check=False, pass_fds=(fd,))
     assert done.returncode == 0, done.stdout + done.stderr
     doc = json.loads(path.read_text())
@@ -362,4 +558,15 @@ def test_bench_loop_json(tmp_path: Path, private_netns: bool) -> None:
     assert set(doc["nodes"]) == {"supervisor", "dynamics", *(f"joint_{j}" for j in range(1, 7)), "plant", "bus_tap"}
     for run in doc["runs"].values():
         assert (Path(run) / "summary.json").exists()  # the run folders are kept
+    assert set(doc["runs"]) == {"realtime", "lockstep"}
+    for key in floor.FLOOR_TARGETS:  # against the probe: present and positive, whatever the verdict
+        e = doc[key]
+        assert {"value", "target", "target_value", "met", "unit", "pairs", "min", "max"} <= set(e), key
+        assert isinstance(e["value"], (int, float)) and e["value"] > 0, (key, e, done.stdout)
+    assert doc["pairs"] == 1 and len(doc["probe_pairs"]) == 1
+    (pair,) = doc["probe_pairs"]
+    assert pair["probe_lockstep"]["torques_seen"] == doc["probe_cycles"]  # the chained cycle went round
+    assert pair["probe_realtime"]["tap_frames"] > 0 and pair["probe_lockstep"]["mode"] == "lockstep"
+    for name in ("probe_realtime", "probe_lockstep"):
+        assert Path(pair["runs"][name]).exists()
     assert "…" not in done.stdout
