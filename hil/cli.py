@@ -1,4 +1,4 @@
-"""The `hil` command: simulate, run, node, bench, experiment."""
+"""The `hil` command: simulate, run, node, bench, experiment, campaign."""
 
 from __future__ import annotations
 
@@ -37,28 +37,17 @@ def _split_rerun(args: argparse.Namespace) -> None:
         args.config, args.rerun = words[keep], words[:keep]
 
 
-def _write_json(path: Path, obj: object) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    tmp.replace(path)
-
-
 def cmd_simulate(args: argparse.Namespace) -> int:
     _split_rerun(args)
     from hil.report import print_summary
     from hil.sim import trace
     from hil.sim.build import load_run
-    from hil.sim.reference import simulate
+    from hil.sim.reference import run_reference
 
     cfg = _config(args)
     load_run(cfg)  # what needs the arm and the DBC (per-joint lists, fault frames) fails before the folder is made
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    tr = simulate(cfg)
-    summary = tr.summary()
-    summary["nodes"] = list(tr.nodes.values())
-    trace.save(tr.arrays, out / trace.TRACES_FILE)
-    _write_json(out / "summary.json", summary)
+    tr, summary = run_reference(cfg, out)
     print_summary(summary, title=f"hil simulate: {summary['scheme']} on {summary['trajectory']} (one process)")
     print(f"wrote {out / 'summary.json'} and {out / trace.TRACES_FILE}")
     return _simulate_rerun(args, cfg, tr, out)
@@ -143,6 +132,29 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0 if run_experiment(args.name, ctx).ok else 1
 
 
+def cmd_campaign(args: argparse.Namespace) -> int:
+    """`hil campaign SPEC [...]` (hil.campaign.runner) or `hil campaign show DIR RUN_ID`."""
+    if args.spec == "show":
+        if len(args.rest) != 2:
+            raise ConfigError("show", "usage: hil campaign show DIR RUN_ID")
+        from hil.campaign.runner import show
+
+        print(json.dumps(show(args.rest[0], args.rest[1]), indent=1))
+        print("(save it as RUN.json; then: hil run RUN.json --out DIR, or hil simulate RUN.json --out DIR)",
+              file=sys.stderr)
+        return 0
+    if args.rest:
+        raise ConfigError("SPEC", f"one spec, not also {' '.join(args.rest)!r}")
+    if args.jobs is not None and not 1 <= args.jobs <= 1024:
+        raise ConfigError("--jobs", f"{args.jobs} outside 1..1024")
+    if args.address is not None and args.executor == "local":
+        raise ConfigError("--address", "joins a Ray cluster: not with --executor local")
+    from hil.campaign.runner import run_campaign
+
+    return run_campaign(args.spec, args.out, address=args.address, engine=args.engine, resume=args.resume,
+                        dry=args.dry_run, executor=args.executor, jobs=args.jobs)
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="hil", description=__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -186,6 +198,22 @@ def parser() -> argparse.ArgumentParser:
                    help="figures: a run.rrd for each run a figure is drawn from (the default with the stack); "
                         "save: for every run; off: none (the default with --engine simulate)")
     e.set_defaults(fn=cmd_experiment)
+
+    c = sub.add_parser("campaign", help="thousands of seeded runs from one spec, on this machine or a Ray cluster "
+                                        "(docs/campaigns.md); or: hil campaign show DIR RUN_ID")
+    c.add_argument("spec", metavar="SPEC", help="campaign spec (TOML), or `show`")
+    c.add_argument("rest", nargs="*", help=argparse.SUPPRESS)
+    c.add_argument("--out", default=None, help="campaign folder (default runs/campaign-NAME)")
+    c.add_argument("--address", default=None, help="join a Ray cluster: auto, or ray://HOST:PORT (default: a "
+                   "local Ray of this machine's size, on 127.0.0.1)")
+    c.add_argument("--engine", choices=("stack", "simulate"), default=None, help="overrides the spec's engine")
+    c.add_argument("--resume", action="store_true", help="run only the runs DIR's table does not have yet")
+    c.add_argument("--dry-run", action="store_true", help="print the number of runs and the first configs; run none")
+    c.add_argument("--executor", choices=("ray", "local"), default="ray", help="ray (default), or local: a process "
+                   "pool on this machine")
+    c.add_argument("--jobs", type=int, default=None, help="CPUs of the local Ray, or the local pool's workers "
+                   "(default: this machine's)")
+    c.set_defaults(fn=cmd_campaign)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
     b.add_argument("what", choices=("dynamics", "loop"))

@@ -175,5 +175,34 @@ def enter_private_netns() -> bool:
     return True
 
 
-if __name__ == "__main__":
+_can_unshare: bool | None = None
+
+
+def private_netns_argv(argv: list[str]) -> list[str] | None:
+    """`argv` run in a fresh private network namespace of its own (lo only, multicast via lo), or None where
+    this process cannot make one (not root, or unshare(1) missing or refused). A campaign's stack run goes
+    there, so that concurrent runs on one host never share a bus, whatever their ports."""
+    global _can_unshare
+    import sys
+
+    unshare = shutil.which("unshare")
+    if os.geteuid() != 0 or unshare is None:
+        return None
+    if _can_unshare is None:
+        _can_unshare = subprocess.run([unshare, "--net", "true"], capture_output=True, check=False).returncode == 0
+    if not _can_unshare:
+        return None
+    return [unshare, "--net", "--", sys.executable, "-m", "hil.bus.netns", "--exec", *argv]
+
+
+def _main(argv: list[str]) -> None:
     setup_loopback()
+    if argv[:1] == ["--exec"] and len(argv) > 1:
+        os.environ[ENV_MARKER] = "1"
+        os.execvp(argv[1], argv[1:])
+
+
+if __name__ == "__main__":
+    import sys
+
+    _main(sys.argv[1:])

@@ -82,11 +82,7 @@ class Run:
         return p if p.exists() else None
 
 
-STOP_KINDS = ("fault", "limit")
-
-
-def stop_events(summary: dict) -> list[dict]:
-    return [e for e in summary.get("events") or [] if e.get("kind") in STOP_KINDS]
+stop_events = trace.stop_events
 
 
 def overrides(cfg: RunConfig, changes: dict[str, Any]) -> RunConfig:
@@ -247,16 +243,11 @@ class Context:
 
     def _simulate_run(self, name: str, cfg: RunConfig, slot: int) -> Run:
         """The one-process reference, bit-identical to the stack in lockstep (tests/test_stack.py)."""
-        from hil.sim.reference import simulate
+        from hil.sim.reference import run_reference
 
         d = self._run_dir(name)
-        tr = simulate(cfg)
-        summary = tr.summary()
-        stopped = bool(stop_events(summary))
-        summary["exit"] = {"status": 1 if stopped else 0}
-        trace.save(tr.arrays, d / trace.TRACES_FILE)
+        tr, summary = run_reference(cfg, d)
         dump_config(cfg, d / "config.json")
-        _write_json(d / "summary.json", summary)
         if self._records(name):
             from hil.viz import session
             from hil.viz.final import record_simulation

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -78,3 +80,28 @@ def simulate(cfg: RunConfig) -> Trace:
     load = {b: {"mean": ld.mean, "p99": ld.p99, "max": ld.max, "bitrate": buses[b].bitrate,
                 "data_bitrate": buses[b].data_bitrate if buses[b].fd else None} for b, ld in eng.load.items()}
     return Trace(cfg, arrays, {r: {**nodes[r].stats(), **nodes[r].report()} for r in names}, load, sup.events)
+
+
+def exit_record(summary: dict) -> dict:
+    """How the run ended, as `hil run` says it: status 1 where the supervisor stopped it, with the first stop's
+    text as the reason, else 0."""
+    stops = trace.stop_events(summary)
+    if stops:
+        return {"status": 1, "reason": f"stopped: {stops[0].get('text', stops[0].get('kind'))}"}
+    return {"status": 0, "reason": "run complete"}
+
+
+def run_reference(cfg: RunConfig, out: Path) -> tuple[Trace, dict]:
+    """`hil simulate`'s run: the reference simulation of `cfg`, its traces.npz and summary.json in `out`
+    (the summary with every node's record and the run's `exit`). The same function for the command, the
+    experiments and the campaigns, so that their rows equal a direct `hil simulate` bit for bit."""
+    tr = simulate(cfg)
+    summary = tr.summary()
+    summary["nodes"] = list(tr.nodes.values())
+    summary["exit"] = exit_record(summary)
+    out.mkdir(parents=True, exist_ok=True)
+    trace.save(tr.arrays, out / trace.TRACES_FILE)
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2) + "\n")
+    tmp.replace(out / "summary.json")
+    return tr, summary

@@ -8,6 +8,15 @@ import numpy as np
 
 from hil.node import percentiles
 
+# The supervisor's events that stop a run: faults (following error, a safe state, a lost peer) and the
+# joint-limit e-stop.
+STOP_KINDS = ("fault", "limit")
+
+
+def stop_events(summary: dict) -> list[dict]:
+    """The events of a summary that stopped its run (an e-stop says why)."""
+    return [e for e in summary.get("events") or [] if e.get("kind") in STOP_KINDS]
+
 TRACES_FILE = "traces.npz"
 
 

@@ -16,6 +16,10 @@ if TYPE_CHECKING:
 
 PROC_TITLE = "hil-node"  # what `ps` shows for a row: f"{PROC_TITLE} {role} --out {out}" (the monitor finds pids by it)
 POLLER = "idle_poller"  # the title's role word of an idle poller (not a row of the process table)
+# The keys `hil run` adds to the reference's summary.json (hil.stack.launcher writes them): a campaign's
+# metric under one of them is not checked against `hil simulate`'s summary.
+STACK_SUMMARY_KEYS = frozenset({"complete", "missing", "bus_tap", "scheduling", "idle_poll", "wall_s", "startup_s",
+                                "launcher", "rerun"})
 
 
 def check_stack_config(cfg: RunConfig) -> None:
