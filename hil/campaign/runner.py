@@ -67,8 +67,10 @@ def check_metrics(spec: CampaignSpec, base: RunConfig, runs: list[Run]) -> list[
 
     extra = STACK_SUMMARY_KEYS if spec.engine == "stack" else frozenset()
     any_faults = any(r.config.get("faults") for r in runs)
+    # The default paths into `faults` are dropped where no run has a fault; a path the user asked for is checked.
+    defaults = () if "metrics" in spec.model_fields_set else DEFAULT_METRICS
     return check_paths(spec.metrics, reference_summary(base), extra_top=frozenset(extra), any_faults=any_faults,
-                       defaults=DEFAULT_METRICS)
+                       defaults=defaults)
 
 
 def spec_hash(spec: CampaignSpec) -> str:
@@ -83,17 +85,18 @@ def tasks_for(spec: CampaignSpec, runs: list[Run], metrics: list[str]) -> list[T
                  extra={"point": r.point, "seed": r.seed, **r.labels}) for r in runs]
 
 
-def dry_run(spec: CampaignSpec, base: RunConfig, runs: list[Run], metrics: list[str], console: Console) -> int:
+def dry_run(spec: CampaignSpec, base: RunConfig, runs: list[Run], metrics: list[str]) -> int:
+    """The count and the first runs' effective configs, as the keys where each differs from the base (stdout)."""
     points = len({r.point for r in runs})
-    console.print(f"campaign: {len(runs)} run(s): {points} point(s) x {len(spec.seed_list)} seed(s), engine "
-                  f"{spec.engine}, base {spec.base_path}")
-    console.print(f"metrics: {', '.join(metrics)}")
+    print(f"campaign: {len(runs)} run(s): {points} point(s) x {len(spec.seed_list)} seed(s), engine "
+          f"{spec.engine}, base {spec.base_path}")
+    print(f"metrics: {', '.join(metrics)}")
     base_raw = base.model_dump(mode="json")
     for r in runs[:DRY_RUN_SHOWN]:
-        changed = {k: v for k, v in _diff(base_raw, r.config).items()}
-        console.print(f"run {r.run_id} (point {r.point}, seed {r.seed}): " + json.dumps(changed, sort_keys=True))
+        print(f"run {r.run_id} (point {r.point}, seed {r.seed}), against the base: "
+              + json.dumps(_diff(base_raw, r.config), sort_keys=True))
     if len(runs) > DRY_RUN_SHOWN:
-        console.print(f"... and {len(runs) - DRY_RUN_SHOWN} more")
+        print(f"... and {len(runs) - DRY_RUN_SHOWN} more")
     return 0
 
 
@@ -115,7 +118,7 @@ def run_campaign(spec_path: str | Path, out: str | Path | None = None, *, addres
     console = console or Console(stderr=True)
     spec, base, runs, metrics = prepare(spec_path, engine)
     if dry:
-        return dry_run(spec, base, runs, metrics, console)
+        return dry_run(spec, base, runs, metrics)
     out = Path(out) if out is not None else Path("runs") / f"campaign-{Path(spec_path).stem}"
     digest = spec_hash(spec)
     rows = _check_out(out, digest, resume)
@@ -157,8 +160,10 @@ def run_campaign(spec_path: str | Path, out: str | Path | None = None, *, addres
         ex.close()
         journal.close()
     rows = journal.rows
-    console.print(f"campaign: {len(rows)} of {len(runs)} run(s) recorded in {out / table.TABLE}, "
-                  f"{sum(failed(r) for r in rows)} failed")
+    n_stopped = sum(r.get("status") == 1 and not failed(r) for r in rows)
+    console.print(f"campaign: {len(rows)} of {len(runs)} run(s) recorded in {out / table.TABLE}: "
+                  f"{sum(failed(r) for r in rows)} failed (could not run: an error, a timeout, a bad config), "
+                  f"{n_stopped} stopped by their own safety chain (exit status 1)")
     if interrupted:
         console.print(f"campaign: interrupted; every finished row is kept: --resume to run the other "
                       f"{len(runs) - len(rows)}")

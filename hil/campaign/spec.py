@@ -203,11 +203,23 @@ def parse_spec(raw: dict, spec_dir: Path | str = ".") -> CampaignSpec:
         try:
             parsed[key] = AXIS_KINDS[kinds[0]].model_validate(table)  # type: ignore[assignment]
         except ValidationError as exc:
-            raise config_error_from_validation(exc, prefix=f"{name}.") from exc
+            raise _named(config_error_from_validation(exc, prefix=f"{name}.")) from exc
     try:
         return CampaignSpec.model_validate({**raw, "axes": parsed, "spec_dir": str(spec_dir)})
     except ValidationError as exc:
-        raise config_error_from_validation(exc) from exc
+        raise _named(config_error_from_validation(exc)) from exc
+
+
+_UNION_TAGS = {"int", "float", "list[int]", "list[float]"}
+
+
+def _named(err: ConfigError) -> ConfigError:
+    """pydantic puts the union member it tried into the path (`seeds.int`): the key is `seeds`."""
+    head, sep, tail = err.key.rpartition(".")
+    while sep and (tail in _UNION_TAGS or (tail.isdigit() and head.endswith((".low", ".high", "seeds")))):
+        err = ConfigError(head, err.message)
+        head, sep, tail = err.key.rpartition(".")
+    return err
 
 
 def load_spec(path: str | Path) -> CampaignSpec:
