@@ -101,14 +101,19 @@ def cmd_bench(args: argparse.Namespace) -> int:
         from hil.bench.dynamics import main as bench_dynamics
 
         return bench_dynamics()
+    if args.what == "campaign":
+        from hil.bench.campaign import main as bench_campaign
+
+        return bench_campaign(json_path=args.json, quick=args.quick,
+                              **({"runs": args.runs} if args.runs is not None else {}))
     from hil.bench.loop import main as bench_loop
 
     return bench_loop(json_path=args.json, load=args.load, rerun=args.rerun,
                       **({"pairs": args.pairs} if args.pairs is not None else {}))
 
 
-def _pairs(text: str) -> int:
-    """`--pairs N`: a whole number, at least 1 (argparse then names the option in its usage error)."""
+def _count(text: str) -> int:
+    """`--pairs N`, `--runs N`: a whole number, at least 1 (argparse then names the option in its usage error)."""
     try:
         n = int(text)
     except ValueError:
@@ -216,17 +221,21 @@ def parser() -> argparse.ArgumentParser:
     c.set_defaults(fn=cmd_campaign)
 
     b = sub.add_parser("bench", help="benchmarks that print figures")
-    b.add_argument("what", choices=("dynamics", "loop"))
-    b.add_argument("--json", metavar="PATH", default=None, help="loop: write every figure, target and verdict "
-                   "as JSON to PATH")
+    b.add_argument("what", choices=("dynamics", "loop", "campaign"))
+    b.add_argument("--json", metavar="PATH", default=None, help="loop, campaign: write every figure, target and "
+                   "verdict as JSON to PATH")
     b.add_argument("--rerun", action="store_true", help="loop: the realtime and lockstep runs again with the Rerun "
                    "recording on (hil run --rerun save), each figure against its run with Rerun off (rerun_ keys)")
     b.add_argument("--load", action="store_true", help="loop: one more realtime run beside a CPU hog (one busy "
                    "loop per CPU), to show how the scheduling degrades")
-    b.add_argument("--pairs", type=_pairs, default=None, metavar="N", help="loop: N pairs (at least 1; default 3) "
+    b.add_argument("--pairs", type=_count, default=None, metavar="N", help="loop: N pairs (at least 1; default 3) "
                    "of the raw-socket probe then the stack, realtime and lockstep; the figures are medians over "
                    "the pairs, and the stack is judged against the probe (cpu_vs_probe, latency_p50_vs_probe, "
                    "lockstep_vs_probe)")
+    b.add_argument("--runs", type=_count, default=None, metavar="N", help="campaign: N runs (at least 1; "
+                   "default 4) of each engine, simulate and stack (lockstep), on T1 per block; blocks: a local Ray "
+                   "of 2 CPUs, a process pool of 2, Ray of 1, the pool, Ray of 2 (hil.bench.campaign)")
+    b.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)  # campaign: a 0.2 s step, one round
     b.set_defaults(fn=cmd_bench)
     return p
 
