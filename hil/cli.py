@@ -132,9 +132,12 @@ def cmd_experiment(args: argparse.Namespace) -> int:
         raise ConfigError("experiment", f"unknown {args.name!r}; one of {', '.join(EXPERIMENTS)}")
     if not 1 <= args.jobs <= 8:
         raise ConfigError("--jobs", f"{args.jobs} outside 1..8")
+    if args.address is not None and args.executor == "local":
+        raise ConfigError("--address", "joins a Ray cluster: not with --executor local")
     cfg = load_config(args.config)
-    ctx = Context(Path(args.out or f"runs/exp-{args.name}"), cfg, args.engine, args.jobs, args.rerun)
-    return 0 if run_experiment(args.name, ctx).ok else 1
+    with Context(Path(args.out or f"runs/exp-{args.name}"), cfg, args.engine, args.jobs, args.rerun,
+                 executor=args.executor, address=args.address) as ctx:
+        return 0 if run_experiment(args.name, ctx).ok else 1
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
@@ -198,7 +201,13 @@ def parser() -> argparse.ArgumentParser:
                    help="stack: the full multi-process stack, lockstep (the reported results); simulate: the "
                         "one-process reference (bit-identical, a quick look)")
     e.add_argument("--config", default=None, help="run config (TOML); default configs/default.toml")
-    e.add_argument("--jobs", type=int, default=2, help="stack runs at once (default 2)")
+    e.add_argument("--jobs", type=int, default=2, help="runs at once: the local Ray's CPUs, or the local pool's "
+                   "workers (default 2)")
+    e.add_argument("--executor", choices=("ray", "local"), default="ray", help="what runs the runs (hil.campaign's "
+                   "executor): ray (default; a local Ray on 127.0.0.1, ended at the end), or local: a process pool "
+                   "on this machine")
+    e.add_argument("--address", default=None, help="join a Ray cluster instead: auto, or ray://HOST:PORT (not with "
+                   "--executor local)")
     e.add_argument("--rerun", choices=("figures", "save", "off"), default=None,
                    help="figures: a run.rrd for each run a figure is drawn from (the default with the stack); "
                         "save: for every run; off: none (the default with --engine simulate)")

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -23,10 +24,10 @@ T = 0.002
 
 
 @pytest.fixture
-def ctx(tmp_path: Path, private_netns: bool, monkeypatch: pytest.MonkeyPatch) -> common.Context:
-    """A stack context of its own (its own bus ports, no recording: the tests judge numbers)."""
-    monkeypatch.setenv(common.PORT_ENV, "47200")
-    return common.Context(tmp_path / "exp", load_config(), "stack", jobs=2, rerun="off")
+def ctx(tmp_path: Path, private_netns: bool) -> Iterator[common.Context]:
+    """A stack context of its own (each run on a bus of its own, no recording: the tests judge numbers)."""
+    with common.Context(tmp_path / "exp", load_config(), "stack", jobs=2, rerun="off") as c:
+        yield c
 
 
 # -- the stepped sine -----------------------------------------------------------------------------------

@@ -1,7 +1,7 @@
 """The experiments' framework, table2 and claims (hil.experiments; docs/paper.md).
 
-One test goes through the full stack (CT3, RCT3 and IJC3 on T1, lockstep, two at once on their own
-ports): the paper's Table 2 ordering on joints 1-3, and results.json against report.md. The others
+One test goes through the full stack (CT3, RCT3 and IJC3 on T1, lockstep, two at once, each on a bus of
+its own): the paper's Table 2 ordering on joints 1-3, and results.json against report.md. The others
 use the one-process reference, which the stack equals bit for bit in lockstep (tests/test_stack.py),
 where the test is about the analysis.
 """
@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hil.bus.netns import private_netns_argv
+from hil.campaign.task import PORT_BLOCK
 from hil.config import SCHEMES, load_config
 from hil.experiments import table2
 from hil.experiments.common import Context, overrides, write_outcome
@@ -25,13 +27,6 @@ from hil.experiments.paper import TABLE2_SCHEMES, draw_model_errors, emulation
 from hil.trajectory import t1
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _ports(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Bus ports of this xdist worker's own, apart from the StackRunner's (tests/conftest.py)."""
-    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
-    index = int(worker[2:]) if worker[2:].isdigit() else 0
-    monkeypatch.setenv("HIL_EXPERIMENT_PORT", str(46000 + 500 * (index % 30) + 450))
 
 
 def table2_rows(report: str) -> dict[int, list[float]]:
@@ -70,13 +65,12 @@ def check_report_matches(out: Path, schemes: tuple[str, ...]) -> dict:
     return res
 
 
-def test_table2_through_the_stack(tmp_path: Path, stack_runner: object, monkeypatch: pytest.MonkeyPatch) -> None:
-    """CT3, RCT3, IJC3 on T1 through the nine-process stack: the paper's ordering on joints 1-3 (CT3 below
-    RCT3 and below IJC3 in position error, and CT3 the smallest velocity error), each run recorded, and
-    results.json matching report.md."""
-    _ports(monkeypatch)
-    ctx = Context(tmp_path / "t2", load_config(), "stack", jobs=2, rerun="save")
-    outcome = table2.run(ctx, schemes=TABLE2_SCHEMES)
+def test_table2_through_the_stack(tmp_path: Path, stack_runner: object) -> None:
+    """CT3, RCT3, IJC3 on T1 through the nine-process stack (hil.campaign's tasks on the local pool): the
+    paper's ordering on joints 1-3 (CT3 below RCT3 and below IJC3 in position error, and CT3 the smallest
+    velocity error), each run recorded, and results.json matching report.md."""
+    with Context(tmp_path / "t2", load_config(), "stack", jobs=2, rerun="save") as ctx:
+        outcome = table2.run(ctx, schemes=TABLE2_SCHEMES)
     write_outcome(ctx, "table2", outcome, 0.0)
     assert outcome.ok, outcome.report
     res = check_report_matches(ctx.out, TABLE2_SCHEMES)
@@ -91,17 +85,33 @@ def test_table2_through_the_stack(tmp_path: Path, stack_runner: object, monkeypa
         assert run.status == 0 and run.summary["complete"] and run.summary["mode"] == "lockstep"
         assert run.rrd is not None and run.rrd.stat().st_size > 0
         assert len(run.summary["nodes"]) == 9  # the stack's processes, not the reference
-    # Distinct port pairs for the two concurrent runs.
+    # Concurrent runs never share a bus: each in a private namespace of its own (as root), else on a port
+    # pair of its own (the task's, from its worker process's pid, in the task's block).
     ports = {json.loads((ctx.out / "runs" / f"{s}.config.json").read_text())["bus"]["ctrl"]["port"]
              for s in TABLE2_SCHEMES}
-    assert len(ports) == 2
+    if private_netns_argv([]) is None:
+        first, pairs = PORT_BLOCK
+        assert all(first <= p < first + 2 * pairs for p in ports), ports
+    for s in TABLE2_SCHEMES:  # the run's own config.json is the one it ran, ports and all
+        assert ctx.used[s].config.bus.ctrl.port in ports
+
+
+def test_a_failed_run_raises_naming_its_log(tmp_path: Path) -> None:
+    """An experiment cannot go on without its run: a row with an error (or no folder) raises, and names the
+    stack's log of `hil run`, beside the run's folder."""
+    ctx = Context(tmp_path / "x", load_config(), "stack")
+    with pytest.raises(RuntimeError, match=r"run CT3 failed \(timeout.*see .*runs/CT3\.log"):
+        ctx._run("CT3", {"run_id": "CT3", "status": None, "reason": "timeout", "error": "timeout: 900 s"})
+    ctx = Context(tmp_path / "y", load_config(), "simulate")
+    with pytest.raises(RuntimeError, match=r"run T1 failed \(bad config: x; exit status 2\)"):
+        ctx._run("T1", {"run_id": "T1", "status": 2, "reason": "bad config: x", "error": None})
 
 
 def test_table2_nine_schemes_report(tmp_path: Path) -> None:
     """All nine schemes (the reference): results.json holds every scheme's per-joint errors, equal to each
     run's summary, and the report says the same numbers; the figures Figs. 2-20 are written."""
-    ctx = Context(tmp_path / "t2", load_config(), "simulate")
-    outcome = table2.run(ctx)
+    with Context(tmp_path / "t2", load_config(), "simulate") as ctx:
+        outcome = table2.run(ctx)
     write_outcome(ctx, "table2", outcome, 0.0)
     res = check_report_matches(ctx.out, SCHEMES)
     assert sorted(res["schemes"]) == sorted(SCHEMES)
@@ -136,6 +146,15 @@ def test_experiment_cli_rejects_unknown_names() -> None:
     done = subprocess.run([sys.executable, "-m", "hil.cli", "experiment", "nope"], capture_output=True, text=True,
                           env=env, cwd=ROOT)
     assert done.returncode == 2 and "experiment" in done.stderr and done.stderr.count("\n") == 1
+
+
+def test_experiment_cli_refuses_an_address_with_the_local_executor(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    done = subprocess.run([sys.executable, "-m", "hil.cli", "experiment", "table2", "--executor", "local",
+                           "--address", "auto", "--out", str(tmp_path / "t2")], capture_output=True, text=True,
+                          env=env, cwd=ROOT)
+    assert done.returncode == 2 and "--address" in done.stderr and done.stderr.count("\n") == 1
+    assert not (tmp_path / "t2").exists()
 
 
 def test_default_model_errors_are_the_documented_draw() -> None:

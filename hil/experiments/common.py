@@ -1,10 +1,12 @@
-"""What every experiment shares: its runs (through the stack, two at once), its figures, its record.
+"""What every experiment shares: its runs (through hil.campaign's executor), its figures, its record.
 
 An experiment is a module with `run(ctx: Context) -> Outcome`. It asks `ctx.run_many` for the runs it
-needs, each a validated `RunConfig`; the framework runs them (lockstep, through the full multi-process
-stack, `hil run` as the user would, each on its own bus port pair so that concurrent runs never share
-a bus; or, with `--engine simulate`, the one-process reference), shows a progress bar, and, once the
-experiment returns, writes `out/results.json` and `out/report.md` and prints where they are.
+needs, each a validated `RunConfig`; the framework runs them as `hil campaign` does, each a
+`hil.campaign.task.Task` (lockstep, through the full multi-process stack, `hil run` as the user would, in
+a private network namespace of its own or on a port pair of its own, so that concurrent runs never share
+a bus; or, with `--engine simulate`, the one-process reference) through the one executor
+(`hil.campaign.executor`: Ray, or a local process pool), shows a progress bar, and, once the experiment
+returns, writes `out/results.json` and `out/report.md` and prints where they are.
 
 Lockstep results do not depend on speed, so independent runs may overlap: `jobs` at once (2 on the
 2-core machines this runs on; more only slows each).
@@ -15,13 +17,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import queue
-import signal
-import subprocess
-import sys
 import time
-from collections.abc import Callable, Collection
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Collection
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,15 +27,15 @@ import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
-from hil.config import RunConfig, dump_config, parse_config
+from hil.campaign.executor import Executor, make_executor, wait_all
+from hil.campaign.task import Task, failed, untar
+from hil.config import RunConfig, load_config, parse_config
 from hil.sim import trace
 
 ENGINES = ("stack", "simulate")
+EXECUTORS = ("ray", "local")
 RERUN_MODES = ("figures", "save", "off")
-RUN_TIMEOUT_S = 900.0  # one stack run, at most (the stack's own stall watchdog fires long before)
-# Bus ports: one pair per concurrent run, from a block of this process's own (so that two experiments
-# started side by side outside a private namespace do not meet either); tests give their own base.
-PORT_ENV = "HIL_EXPERIMENT_PORT"
+RUN_TIMEOUT_S = 900.0  # one run, at most (the stack's own stall watchdog fires long before)
 _META_KEYS = ("experiment", "engine", "ok", "figures", "runs", "elapsed_s")
 
 
@@ -105,17 +102,28 @@ def _key(cfg: RunConfig, engine: str) -> str:
 
 
 class Context:
-    """An experiment's view of the framework: where it writes, the loaded config, how runs are run."""
+    """An experiment's view of the framework: where it writes, the loaded config, how runs are run.
+
+    `executor`: "ray" (the CLI's default: a local Ray of `jobs` CPUs on 127.0.0.1, or, with `address`,
+    the Ray cluster there) or "local" (a process pool of `jobs` workers on this host). The executor is
+    made at the first run and shared with the sub-experiments' contexts; `close()` (or `with`) ends it."""
 
     def __init__(self, out: Path, base: RunConfig, engine: str = "stack", jobs: int = 2,
                  rerun: str | None = None, console: Console | None = None,
-                 _shared: dict[str, Any] | None = None) -> None:
+                 _shared: dict[str, Any] | None = None, executor: str = "local",
+                 address: str | None = None) -> None:
         if engine not in ENGINES:
             raise ValueError(f"engine {engine!r}: one of {', '.join(ENGINES)}")
+        if executor not in EXECUTORS:
+            raise ValueError(f"executor {executor!r}: one of {', '.join(EXECUTORS)}")
+        if address is not None and executor != "ray":
+            raise ValueError("address joins a Ray cluster: not with executor local")
         self.out = Path(out)
         self.base = base
         self.engine = engine
         self.jobs = max(1, int(jobs))
+        self.executor = executor
+        self.address = address
         # Which runs record their run.rrd (hil run --rerun save): "figures", those an experiment draws
         # its figures from (a recording costs a stack run about 1.5 s); "save", every run; "off", none.
         # The reference records none by default (it is the quick look).
@@ -123,11 +131,29 @@ class Context:
         if self.rerun not in RERUN_MODES:
             raise ValueError(f"rerun {self.rerun!r}: one of {', '.join(RERUN_MODES)}")
         self.console = console or Console(stderr=True)
-        # Shared with sub-experiments (claims): runs already done, outcomes already written.
-        self._shared = _shared if _shared is not None else {"runs": {}, "outcomes": {}}
+        # Shared with sub-experiments (claims): runs already done, outcomes already written, the executor.
+        self._shared = _shared if _shared is not None else {"runs": {}, "outcomes": {}, "pool": None}
         self.used: dict[str, Run] = {}
         self._record: set[str] = set()
         self.out.mkdir(parents=True, exist_ok=True)
+
+    def __enter__(self) -> Context:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """End the executor (a local Ray this started, or the process pool), if a run made one."""
+        pool = self._shared.get("pool")
+        self._shared["pool"] = None
+        if pool is not None:
+            pool.close()
+
+    def _pool(self) -> Executor:
+        if self._shared.get("pool") is None:
+            self._shared["pool"] = make_executor(self.executor, self.address, self.jobs)
+        return self._shared["pool"]
 
     # -- where things go -------------------------------------------------------------------------
 
@@ -137,7 +163,8 @@ class Context:
 
     def sub(self, name: str) -> Context:
         """A context for another experiment inside this one (out/NAME), sharing the runs done so far."""
-        return Context(self.out / name, self.base, self.engine, self.jobs, self.rerun, self.console, self._shared)
+        return Context(self.out / name, self.base, self.engine, self.jobs, self.rerun, self.console, self._shared,
+                       executor=self.executor, address=self.address)
 
     def experiment(self, name: str) -> tuple[Outcome, Path]:
         """Run experiment NAME into out/NAME (once per invocation) and write its record; its outcome
@@ -151,7 +178,7 @@ class Context:
     # -- runs ------------------------------------------------------------------------------------
 
     def run_many(self, jobs: list[tuple[str, RunConfig]], figures: Collection[str] | None = None) -> dict[str, Run]:
-        """Run every (name, config), lockstep, `self.jobs` at once, each in out/runs/NAME/; a run
+        """Run every (name, config), lockstep, through the executor, each in out/runs/NAME/; a run
         whose config was already run in this invocation is not run again. `figures`: the runs the
         experiment draws figures from (recorded under rerun "figures"; default all)."""
         names = [n for n, _ in jobs]
@@ -170,90 +197,70 @@ class Context:
             else:
                 todo.append((name, cfg, key))
         if todo:
-            fn = self._stack_run if self.engine == "stack" else self._simulate_run
-            for name, run in self._with_progress(todo, fn).items():
+            for name, run in self._with_progress(todo).items():
                 result[name] = run
                 cache[next(k for n, _, k in todo if n == name)] = run
         result = {n: result[n] for n in names}  # in the order asked for
         self.used.update(result)
         return result
 
-    def _with_progress(self, todo: list[tuple[str, RunConfig, str]],
-                       fn: Callable[[str, RunConfig, int], Run]) -> dict[str, Run]:
-        slots: queue.Queue[int] = queue.Queue()
-        width = self.jobs if self.engine == "stack" else 1
-        for s in range(width):
-            slots.put(s)
-        done: dict[str, Run] = {}
+    def _with_progress(self, todo: list[tuple[str, RunConfig, str]]) -> dict[str, Run]:
+        """The runs as tasks through the executor, a progress bar advancing as their rows come in; then
+        each run from its folder (an experiment cannot go on without one of its runs: a failed run raises)."""
+        tasks = [self._task(name, cfg) for name, cfg, _ in todo]
+        pool = self._pool()
         columns = (SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                    TimeElapsedColumn())
+        head = f"{self.out.name}: {len(todo)} {self.engine} run(s)"
         with Progress(*columns, console=self.console, transient=False) as bar:
-            total = bar.add_task(f"{self.out.name}: {len(todo)} {self.engine} run(s)", total=len(todo))
+            total = bar.add_task(head, total=len(todo))
 
-            def one(item: tuple[str, RunConfig, str]) -> Run:
-                name, cfg, _ = item
-                slot = slots.get()
-                task = bar.add_task(f"  {name}", total=None)
-                try:
-                    return fn(name, cfg, slot)
-                finally:
-                    slots.put(slot)
-                    bar.remove_task(task)
-                    bar.advance(total)
+            def on_row(row: dict[str, Any], _elapsed: float) -> None:
+                bar.update(total, advance=1, description=f"{head} (last: {row['run_id']})")
 
-            with ThreadPoolExecutor(max_workers=width) as pool:
-                for (name, _, _), run in zip(todo, pool.map(one, todo), strict=True):
-                    done[name] = run
-        return done
+            rows = wait_all(pool, tasks, on_row)
+            bar.update(total, description=head)
+        return {name: self._run(name, row) for (name, _, _), row in zip(todo, rows, strict=True)}
 
     def _records(self, name: str) -> bool:
         return self.rerun == "save" or (self.rerun == "figures" and name in self._record)
 
     def _run_dir(self, name: str) -> Path:
-        d = self.out / "runs" / name
-        d.mkdir(parents=True, exist_ok=True)
-        return d
+        return self.out / "runs" / name
 
-    def _ports(self, slot: int) -> int:
-        base = int(os.environ.get(PORT_ENV, 0)) or 36000 + 8 * (os.getpid() % 500)
-        return base + 2 * slot
+    def _remote(self) -> bool:
+        """A Ray cluster's workers may be on other hosts, with no disk of this one: there, a run writes
+        its folder in its worker's scratch and the row brings it back (as a tar); else in place."""
+        return self.executor == "ray" and self.address is not None
 
-    def _stack_run(self, name: str, cfg: RunConfig, slot: int) -> Run:
-        """`hil run` in a subprocess (the launcher owns its process's signals and niceness), on ports of
-        its own."""
+    def _task(self, name: str, cfg: RunConfig) -> Task:
+        raw = cfg.model_dump(mode="json")
+        raw["base_dir"] = cfg.base_dir  # as dump_config writes it
+        remote = self._remote()
+        return Task(run_id=name, config=raw, engine=self.engine, metrics=(), timeout_s=RUN_TIMEOUT_S,
+                    keep="all" if remote else "none",
+                    out_dir=None if remote else str(self._run_dir(name).resolve()),
+                    rerun="save" if self._records(name) else "off")
+
+    def _run(self, name: str, row: dict[str, Any]) -> Run:
+        """The finished run from its folder: its summary.json, its config.json (the config it ran, its
+        ports included), its traces (loaded when first asked for)."""
         d = self._run_dir(name)
-        port = self._ports(slot)
-        cfg = overrides(cfg, {"bus.ctrl.port": port, "bus.wiring.port": port + 1})
-        path = d.parent / f"{name}.config.json"
-        dump_config(cfg, path)
-        cmd = [sys.executable, "-m", "hil.cli", "run", str(path), "--out", str(d), "--rerun",
-               "save" if self._records(name) else "off"]
-        with open(d.parent / f"{name}.log", "w") as log:
-            proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-            try:
-                rc = proc.wait(timeout=RUN_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)  # the launcher's own group: its nodes die with it
-                rc = proc.wait()
+        folder = row.pop("folder", None)
+        if folder is not None:
+            untar(folder, d)
         s = d / "summary.json"
-        summary = json.loads(s.read_text()) if s.exists() else {"complete": False}
-        if not (d / trace.TRACES_FILE).exists():
-            raise RuntimeError(f"run {name} wrote no traces (exit status {rc}); see {d.parent / (name + '.log')}")
-        return Run(name, d, cfg, rc, summary)
-
-    def _simulate_run(self, name: str, cfg: RunConfig, slot: int) -> Run:
-        """The one-process reference, bit-identical to the stack in lockstep (tests/test_stack.py)."""
-        from hil.sim.reference import run_reference
-
-        d = self._run_dir(name)
-        tr, summary = run_reference(cfg, d)
-        dump_config(cfg, d / "config.json")
-        if self._records(name):
-            from hil.viz import session
-            from hil.viz.final import record_simulation
-
-            record_simulation(cfg, tr, d, session.new_plan("save", None))
-        return Run(name, d, cfg, summary["exit"]["status"], summary, tr.arrays)
+        if failed(row) or not s.exists() or not (d / trace.TRACES_FILE).exists():
+            why = row.get("error") or row.get("reason") or "no summary.json or traces"
+            msg = f"run {name} failed ({why}; exit status {row.get('status')})"
+            if self.engine == "stack" and not self._remote():  # the task's log of `hil run`, beside the folder
+                msg += f"; see {d.parent / f'{name}.log'}"
+            if row.get("traceback"):
+                msg += f"\n{row['traceback']}"
+            raise RuntimeError(msg)
+        summary = json.loads(s.read_text())
+        cfg = load_config(d / "config.json")
+        return Run(name, d, cfg, int(row["status"]), summary)
 
 
 def _write_json(path: Path, obj: object) -> None:
