@@ -130,11 +130,16 @@ def test_a_failing_run_is_a_row_and_the_campaign_goes_on(local_ray: object, tmp_
     crash = rows[("dd_arm2.toml", "crash", 0.2)]
     assert crash["status"] in (0, 1) and crash["error"] is None and crash["faults.0.detected_cycle"] == 40
     for fault in ("none", "crash"):
-        bad = rows[("nowhere.toml", fault, 0.2)]
-        assert bad["status"] == 2 and "arm.drive" in bad["reason"] and bad["error"] is None, bad
-        slow = rows[("dd_arm2.toml", fault, 60.0)]
-        assert slow["status"] is None and slow["error"].startswith("timeout") and slow["wall_s"] < 30, slow
-        assert (out / slow["folder"] / "config.json").is_file()  # kept: the failed run's folder
+        for duration in (0.2, 60.0):
+            bad = rows[("nowhere.toml", fault, duration)]
+            assert bad["status"] == 2 and "arm.drive" in bad["reason"] and bad["error"] is None, bad
+    slow = rows[("dd_arm2.toml", "none", 60.0)]
+    assert slow["status"] is None and slow["error"].startswith("timeout") and slow["wall_s"] < 30, slow
+    assert (out / slow["folder"] / "config.json").is_file()  # kept: the failed run's folder
+    # The crash on the long step: the supervisor finds the heartbeat lost (2 s) and stops the run, well
+    # before the timeout: it ran, and stopped on its own safety chain.
+    stopped = rows[("dd_arm2.toml", "crash", 60.0)]
+    assert stopped["status"] == 1 and stopped["error"] is None and "heartbeat" in stopped["reason"], stopped
     report = (out / "report.md").read_text()
     assert "## Failed runs" in report and report.count("| `") >= 4
 

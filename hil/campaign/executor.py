@@ -60,11 +60,13 @@ class RayExecutor:
         if self.started:
             common = {"log_to_driver": False, "configure_logging": True, "logging_level": "ERROR"}
             if address is None:
-                # A local Ray of this machine's size, every server it opens on 127.0.0.1.
-                ray.init(num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False,
+                # A new local Ray of this machine's size, every server it opens on 127.0.0.1 ("local": not a
+                # cluster that `ray start` left on this machine, which ray.init() with no address would join).
+                ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1, include_dashboard=False,
                          _node_ip_address="127.0.0.1", **common)
             else:
-                ray.init(address=address, **common)
+                ip = _local_ip_towards(address)
+                ray.init(address=address, **({"_node_ip_address": ip} if ip else {}), **common)
         self._remote = ray.remote(run_task)
         self._pending: dict[Any, Task] = {}
 
@@ -116,6 +118,21 @@ class RayExecutor:
             self._pending.clear()
         if self.started and ray.is_initialized():
             ray.shutdown()
+
+
+def _local_ip_towards(address: str) -> str | None:
+    """This host's address on the route to a cluster's head (`HOST:PORT`), which the driver tells the workers
+    to reach it at: Ray's own guess asks the route to a public resolver, which on a host with no default
+    route (a lab's private network, a test's namespace) finds nothing. A UDP connect sends no packet."""
+    if address in ("auto", "local") or address.startswith("ray://"):
+        return None
+    host, _, port = address.rpartition(":")
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.connect((host or address, int(port) if port.isdigit() else 6379))
+            return s.getsockname()[0]
+    except OSError:
+        return None
 
 
 class LocalExecutor:
