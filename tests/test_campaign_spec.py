@@ -180,3 +180,11 @@ def test_bad_cli_arguments_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture)
     assert main(["campaign", "show", str(tmp_path)]) == 2
     assert main(["campaign", "show", str(tmp_path), "abc"]) == 2
     assert "holds no campaign" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["fault_coverage", "where_ct_breaks", "robustness"])
+def test_the_shipped_example_specs_expand(name: str, capsys: pytest.CaptureFixture) -> None:
+    assert main(["campaign", str(CONFIGS / "campaigns" / f"{name}.toml"), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    want = {"fault_coverage": 270, "where_ct_breaks": 112, "robustness": 150}[name]
+    assert out.startswith(f"campaign: {want} run(s)")

@@ -98,6 +98,8 @@ def _check(node: Any, parts: list[str], path: str) -> None:
                 node = next(iter(node.values()))
             elif part in node:
                 node = node[part]
+            elif not node:  # a table whose keys come with the run (saturation.joints: the joints that saturated)
+                return
             else:
                 keys = ", ".join(sorted(node)) if len(node) <= 24 else f"{len(node)} keys"
                 raise ConfigError("metrics", f"{path!r}: no summary has {'.'.join([*done, part])!r} "

@@ -15,13 +15,13 @@ one (`hil.stack.sched.fifo_priority`), so that it yields to a realtime run besid
 Each row also names its CPU lane. Pinned, a process wakes on the CPU whose caches still
 hold it from its last cycle instead of wherever the scheduler finds room: on this 2-vCPU
 VM that cut the stack's CPU per cycle by about a tenth and the torque latency by 20-50 us
-(README, "Each process on its own CPU"). The joint controllers alternate between the two lanes so that both
+(docs/architecture.md, "Each process on its own CPU"). The joint controllers alternate between the two lanes so that both
 CPUs serve the cycle's two bursts (SYNC, then TORQUE_CMD) in parallel; the supervisor,
 whose SYNC starts the burst, shares its lane with the plant, which runs last, and the
 coprocessor shares the other with the tap, which polls.
 
 Not rows of the table: the idle pollers, one per CPU in realtime where the kernel cannot keep an
-idle CPU polling (`timing.idle_pollers`, README "Idle pollers, where the kernel cannot poll"). They
+idle CPU polling (`timing.idle_pollers`, docs/architecture.md, "Idle pollers, where the kernel cannot poll"). They
 emulate nothing; like the PM QoS request they stand in for, they belong to the machine, not the stack.
 
 The launcher forks every row from one process that has imported hil and loaded the

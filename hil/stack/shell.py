@@ -327,7 +327,7 @@ class Shell:
         """One UDP socket's frames read and handed to the node in one loop: `recv_all` then `_deliver`
         for each frame, with only the steps a node without faults takes, and no list between them. Every wake-up
         runs this, and on this VM a wake-up runs with cold caches: each bytecode and system call on it costs
-        several times what it costs warm (README, "Figures"). None where the general path must serve: node
+        several times what it costs warm (docs/performance.md). None where the general path must serve: node
         or lockstep frame faults, several sockets, SocketCAN."""
         port = self.ports.get(name)
         if self.gate is not None or self.absent is not None or port is None or port._one is None or \

@@ -43,7 +43,7 @@ from hil.node import COMMANDS
 BUS_LOAD_FILE = "bus_load.npz"
 TAP_FILE = "bus_tap.json"
 BUSES = ("ctrl", "wiring")
-POLL_S = 0.010  # 0.36 -> 0.18 polls a cycle: about 12 us of its CPU a cycle less (README, "Figures")
+POLL_S = 0.010  # 0.36 -> 0.18 polls a cycle: about 12 us of its CPU a cycle less (docs/performance.md)
 BATCH = 256
 _HEADER = struct.Struct("<IBB")  # can_id, len, flags: the start of can_frame and canfd_frame
 _PLAIN_FLAGS = 0xE0000000  # EFF, RTR, ERR: a frame with none of them is logged by the fast path
