@@ -15,8 +15,8 @@ one (`hil.stack.sched.fifo_priority`), so that it yields to a realtime run besid
 Each row also names its CPU lane. Pinned, a process wakes on the CPU whose caches still
 hold it from its last cycle instead of wherever the scheduler finds room: on this 2-vCPU
 VM that cut the stack's CPU per cycle by about a tenth and the torque latency by 20-50 us
-(docs/architecture.md, "Each process on its own CPU"). The joint controllers alternate between the two lanes so that both
-CPUs serve the cycle's two bursts (SYNC, then TORQUE_CMD) in parallel; the supervisor,
+(docs/architecture.md, "Each process on its own CPU"). The joint controllers alternate between the
+two lanes so that both CPUs serve the cycle's two bursts (SYNC, then TORQUE_CMD) in parallel; the supervisor,
 whose SYNC starts the burst, shares its lane with the plant, which runs last, and the
 coprocessor shares the other with the tap, which polls.
 
