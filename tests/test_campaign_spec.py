@@ -188,3 +188,14 @@ def test_the_shipped_example_specs_expand(name: str, capsys: pytest.CaptureFixtu
     out = capsys.readouterr().out
     want = {"fault_coverage": 270, "where_ct_breaks": 112, "robustness": 150}[name]
     assert out.startswith(f"campaign: {want} run(s)")
+
+
+def test_ray_is_imported_by_campaigns_only() -> None:
+    # hil run, hil simulate and the campaign's own modules import no Ray: only an executor that starts one does.
+    import subprocess
+    import sys
+
+    code = ("import sys, hil.cli, hil.stack.launcher, hil.stack.shell, hil.sim.reference, hil.campaign.runner, "
+            "hil.campaign.executor, hil.experiments.common; print('ray' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert done.stdout.strip() == "False"
