@@ -132,7 +132,6 @@ def run_campaign(spec_path: str | Path, out: str | Path | None = None, *, addres
                 fh.write(json.dumps(r.plan_row()) + "\n")
     from hil.campaign.executor import make_executor
 
-    t0 = time.monotonic()
     ex = make_executor(executor, address, jobs)
     _write_campaign(out, spec, spec_path, digest, len(runs), ex)
     journal = table.Journal(out, rows, axes)
@@ -145,15 +144,18 @@ def run_campaign(spec_path: str | Path, out: str | Path | None = None, *, addres
         with Progress(*columns, console=console) as bar:
             task_id = bar.add_task(f"campaign {Path(spec_path).stem} ({ex.name}, {spec.engine})", total=len(runs),
                                    completed=len(rows), failed=n_failed, rate="-")
+            t_first = None
             for i, row in enumerate(ex.run(todo), start=1):
+                t_first = t_first or time.monotonic()
                 data = row.pop("folder", None)
                 if data is not None:
                     untar(data, out / "runs" / row["run_id"])
                     row["folder"] = f"runs/{row['run_id']}"
                 journal.append(row)
                 n_failed += failed(row)
-                rate = i / max(time.monotonic() - t0, 1e-9) * 60.0
-                bar.update(task_id, advance=1, failed=n_failed, rate=f"{rate:.0f}")
+                # Runs per minute since the first row (not counting Ray's start-up and the workers' imports).
+                rate = "-" if i == 1 else f"{(i - 1) / max(time.monotonic() - t_first, 1e-9) * 60.0:.0f}"
+                bar.update(task_id, advance=1, failed=n_failed, rate=rate)
     except KeyboardInterrupt:
         interrupted = True
     finally:
