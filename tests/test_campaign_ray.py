@@ -113,35 +113,32 @@ def test_stack_rows_equal_direct_hil_run(local_ray: object, stack_runner, tmp_pa
 
 
 def test_a_failing_run_is_a_row_and_the_campaign_goes_on(local_ray: object, tmp_path: Path) -> None:
-    # One point's arm file does not exist (a bad path), the 60 s steps take longer than the timeout, one
-    # fault crashes a node (the coprocessor detects it: the run ran), the rest are fine.
+    # Four points, zipped: a good run; one whose arm file does not exist (a bad path: status 2); a crash
+    # of joint_3 that the supervisor stops (its heartbeat lost after 0.2 s: status 1, it ran); one far
+    # slower than the timeout (60 s of T1-like steps at 200 RK4 substeps a cycle: minutes, against 20 s;
+    # the others take a second or two even on a loaded machine).
     spec = tmp_path / "fail.toml"
-    spec.write_text(BASE + 'timeout_s = 5.0\n[axes]\n"arm.drive" = ["dd_arm2.toml", "nowhere.toml"]\n'
-                    '"run.trajectory" = ["step"]\n'
-                    '"faults" = { values = [[], [{kind = "crash", node = "joint_3", at_cycle = 40}]], '
-                    'labels = ["none", "crash"] }\n"trajectory.step_duration_s" = [0.2, 60.0]\n')
+    spec.write_text(BASE + 'timeout_s = 20.0\n[axes]\n"run.trajectory" = ["step"]\n'
+                    '"timing.heartbeat_timeout_s" = [0.2]\n'
+                    '"arm.drive" = { values = ["dd_arm2.toml", "nowhere.toml", "dd_arm2.toml", "dd_arm2.toml"], '
+                    'group = "p" }\n'
+                    '"faults" = { values = [[], [], [{kind = "crash", node = "joint_3", at_cycle = 40}], []], '
+                    'labels = ["none", "none", "crash", "none"], group = "p" }\n'
+                    '"trajectory.step_duration_s" = { values = [0.2, 0.2, 3.0, 60.0], group = "p" }\n'
+                    '"plant.substeps" = { values = [8, 8, 8, 200], group = "p" }\n')
     out = tmp_path / "camp"
     assert run_campaign(spec, out) == 0
-    rows = {(r["arm.drive"], r["faults"], r["trajectory.step_duration_s"]): r
-            for r in table.read_table(out / table.TABLE)}
-    assert len(rows) == 8
-    ok = rows[("dd_arm2.toml", "none", 0.2)]
-    assert ok["status"] == 0 and ok["error"] is None and ok["folder"] is None  # keep = "failed"
-    crash = rows[("dd_arm2.toml", "crash", 0.2)]
-    assert crash["status"] in (0, 1) and crash["error"] is None and crash["faults.0.detected_cycle"] == 40
-    for fault in ("none", "crash"):
-        for duration in (0.2, 60.0):
-            bad = rows[("nowhere.toml", fault, duration)]
-            assert bad["status"] == 2 and "arm.drive" in bad["reason"] and bad["error"] is None, bad
-    slow = rows[("dd_arm2.toml", "none", 60.0)]
-    assert slow["status"] is None and slow["error"].startswith("timeout") and slow["wall_s"] < 30, slow
+    rows = {r["point"]: r for r in table.read_table(out / table.TABLE)}
+    assert sorted(rows) == [0, 1, 2, 3]
+    ok, bad, crash, slow = (rows[p] for p in range(4))
+    assert ok["status"] == 0 and ok["error"] is None and ok["folder"] is None, ok  # keep = "failed"
+    assert bad["status"] == 2 and "arm.drive" in bad["reason"] and bad["error"] is None, bad
+    assert crash["status"] == 1 and crash["error"] is None and "heartbeat" in crash["reason"], crash
+    assert crash["faults.0.detected_cycle"] == 40 and crash["folder"] is None  # it ran: not a failure
+    assert slow["status"] is None and slow["error"].startswith("timeout") and slow["wall_s"] < 60, slow
     assert (out / slow["folder"] / "config.json").is_file()  # kept: the failed run's folder
-    # The crash on the long step: the supervisor finds the heartbeat lost (2 s) and stops the run, well
-    # before the timeout: it ran, and stopped on its own safety chain.
-    stopped = rows[("dd_arm2.toml", "crash", 60.0)]
-    assert stopped["status"] == 1 and stopped["error"] is None and "heartbeat" in stopped["reason"], stopped
     report = (out / "report.md").read_text()
-    assert "## Failed runs" in report and report.count("| `") >= 4
+    assert "## Failed runs" in report and f"`{bad['run_id']}`" in report and f"`{slow['run_id']}`" in report
 
 
 def _journal_lines(out: Path) -> int:

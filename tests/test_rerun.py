@@ -327,6 +327,8 @@ def _listening(pid: int) -> list[tuple[str, int]]:
             if f[3] != "0A":  # LISTEN
                 continue
             addr, port = f[1].split(":")
+            if name == "tcp6" and addr.startswith("0000000000000000FFFF0000"):  # ::ffff:a.b.c.d, an IPv4 socket
+                name, addr = "tcp", addr[24:]
             if name == "tcp":
                 ip = ".".join(str(int(addr[i:i + 2], 16)) for i in (6, 4, 2, 0))
             else:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import signal
 import time
 from pathlib import Path
 from typing import Any
@@ -135,6 +136,9 @@ def run_campaign(spec_path: str | Path, out: str | Path | None = None, *, addres
     ex = make_executor(executor, address, jobs)
     _write_campaign(out, spec, spec_path, digest, len(runs), ex)
     journal = table.Journal(out, rows, axes)
+    # Ctrl-C is how a campaign is stopped (every finished row kept): take it even where this process was
+    # started with SIGINT ignored (a background job of a shell, a test runner's worker).
+    old_sigint = signal.signal(signal.SIGINT, signal.default_int_handler)
     n_failed = sum(failed(r) for r in rows)
     interrupted = False
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
@@ -159,8 +163,13 @@ def run_campaign(spec_path: str | Path, out: str | Path | None = None, *, addres
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        ex.close()
-        journal.close()
+        try:
+            ex.close()
+        except KeyboardInterrupt:  # a second Ctrl-C while the runs stop: the rows are kept all the same
+            interrupted = True
+        finally:
+            journal.close()
+            signal.signal(signal.SIGINT, old_sigint)
     rows = journal.rows
     n_stopped = sum(r.get("status") == 1 and not failed(r) for r in rows)
     console.print(f"campaign: {len(rows)} of {len(runs)} run(s) recorded in {out / table.TABLE}: "
