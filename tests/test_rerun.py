@@ -314,8 +314,36 @@ def test_ctrl_c_leaves_a_valid_recording(stack_runner, tmp_path: Path) -> None:
 
 # -- serve: the web viewer on 127.0.0.1 only -------------------------------------------------------------------
 
-def _listening(pid: int) -> list[tuple[str, int]]:
-    """(address, port) of every listening TCP socket in the network namespace of `pid`."""
+def _socket_inodes(root: int) -> set[str]:
+    """The inodes of the sockets that process `root` and its descendants hold open."""
+    parent = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                parent[int(d.name)] = int((d / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, IndexError, ValueError):
+                continue
+    tree, grew = {root}, True
+    while grew:
+        more = {p for p, pp in parent.items() if pp in tree} - tree
+        tree |= more
+        grew = bool(more)
+    inodes = set()
+    for pid in tree:
+        try:
+            for fd in Path(f"/proc/{pid}/fd").iterdir():
+                link = os.readlink(fd)
+                if link.startswith("socket:["):
+                    inodes.add(link[8:-1])
+        except OSError:
+            continue
+    return inodes
+
+
+def _listening(pid: int, tree: bool = False) -> list[tuple[str, int]]:
+    """(address, port) of every listening TCP socket in the network namespace of `pid`; with `tree`, only
+    those that `pid` and its descendants hold (the namespace may hold other tests' servers: Ray's)."""
+    mine = _socket_inodes(pid) if tree else None
     out = []
     for name in ("tcp", "tcp6"):
         try:
@@ -324,7 +352,7 @@ def _listening(pid: int) -> list[tuple[str, int]]:
             continue
         for r in rows:
             f = r.split()
-            if f[3] != "0A":  # LISTEN
+            if f[3] != "0A" or (mine is not None and f[9] not in mine):  # LISTEN (and held by the group)
                 continue
             addr, port = f[1].split(":")
             if name == "tcp6" and addr.startswith("0000000000000000FFFF0000"):  # ::ffff:a.b.c.d, an IPv4 socket
@@ -356,7 +384,7 @@ def test_serve_binds_only_to_loopback(stack_runner, tmp_path: Path) -> None:
             plan = json.loads((out / session.PARTS_DIR / session.PLAN_FILE).read_text())
             grpc = int(re.search(r":(\d+)/proxy", plan["url"]).group(1))
             web = int(re.search(r"http://127\.0\.0\.1:(\d+)/", url).group(1))
-            socks = _listening(proc.pid)
+            socks = _listening(proc.pid, tree=True)  # hil run's own: the launcher, the monitor, the viewer
             ports = {p for _, p in socks}
             assert {grpc, web} <= ports, socks
             assert all(ip == "127.0.0.1" for ip, _ in socks), f"a socket listens beyond 127.0.0.1: {socks}"
