@@ -336,8 +336,10 @@ def write_specs(root: Path, runs: int, quick: bool) -> dict[str, Path]:
     for name, engine, sd in (("simulate", "simulate", seeds), ("stack", "stack", seeds),
                              ("warm", "simulate", [WARM_SEED + k for k in range(max(WORKERS))])):
         p = root / f"{name}.toml"
+        # One CPU a task, stack runs too (a campaign's default asks two for a stack): W workers are then W
+        # runs at once on Ray as in the pool, and the two are compared at the same concurrency.
         p.write_text(f'base = "{base}"\nengine = "{engine}"\nseeds = {sd}\nkeep = "none"\n'
-                     f"timeout_s = {TIMEOUT_S}\n{axes}")
+                     f"timeout_s = {TIMEOUT_S}\nstack_cpus = 1.0\n{axes}")
         paths[name] = p
     return paths
 

@@ -83,6 +83,7 @@ class RayExecutor:
         # Twice the cluster's CPUs in flight: every worker busy, the rest queued in Ray (not all at once:
         # a campaign of 10^5 runs would hold 10^5 task specs), and Ctrl-C has little to cancel.
         window = 2 * self.capacity()
+        largest = max((n["cpus"] or 0 for n in self.nodes()), default=1) or 1
         exhausted = False
         while True:
             while not exhausted and len(self._pending) < window:
@@ -90,7 +91,8 @@ class RayExecutor:
                 if t is None:
                     exhausted = True
                     break
-                ref = self._remote.options(num_cpus=t.cpus, max_retries=0, name=f"hil-run-{t.run_id}").remote(t)
+                cpus = min(t.cpus, largest)  # more than any node has would wait for ever
+                ref = self._remote.options(num_cpus=cpus, max_retries=0, name=f"hil-run-{t.run_id}").remote(t)
                 self._pending[ref] = t
             if not self._pending:
                 return

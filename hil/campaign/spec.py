@@ -125,9 +125,11 @@ class CampaignSpec(_Strict):
     # One run, at most (wall clock): past it the run is a row with its error, and the campaign goes on.
     timeout_s: float = Field(600.0, gt=0.0, le=86_400.0)
     random_seed: int = Field(0, ge=0)
-    # What a task declares to Ray: a lockstep stack is a chain of wake-ups (one process runs at a time,
-    # measured: 1.1-1.3 CPUs busy), so one CPU; a simulate run is one Python thread.
-    stack_cpus: float = Field(1.0, gt=0.0, le=64.0)
+    # What a task declares to Ray. A lockstep stack keeps two CPUs busy (9 processes and the tap, whose
+    # wake-ups overlap: 94-95 % of this 2-CPU machine in `hil bench loop`; two stacks at once on it ran
+    # 10 % more runs a minute than one, `hil bench campaign`), so two; a simulate run is one Python thread.
+    # A task never asks for more than the largest node has (a 1-CPU laptop still runs stacks).
+    stack_cpus: float = Field(2.0, gt=0.0, le=64.0)
     simulate_cpus: float = Field(1.0, gt=0.0, le=64.0)
     axes: dict[str, Axis] = Field(default_factory=dict)
     # The report: the metric whose threshold draws a boundary on a two-axis map, and the threshold.
