@@ -23,8 +23,6 @@ from typing import Any, Protocol
 
 from hil.campaign.task import Task, run_task
 
-CANCEL_GRACE_S = 20.0  # after Ctrl-C: for cancelled tasks to stop their runs, before Ray kills the workers
-
 
 class Executor(Protocol):
     name: str
@@ -106,20 +104,21 @@ class RayExecutor:
                 yield row
 
     def close(self) -> None:
+        """Stop: a Ray this started or joined is shut down, which ends this job's tasks with their workers (a
+        stack run's `hil run` goes with its worker: setpriv --pdeathsig). No task is cancelled one by one
+        first: a cancel that races the task's completion aborts the driver inside Ray 2.61 ("Tried to
+        complete task that was not pending", seen after a Ctrl-C), and the rows are all kept either way."""
         ray = self.ray
-        if self._pending:
-            # Cancel gently first: the task gets KeyboardInterrupt and takes its stack down; then force.
-            for ref in self._pending:
+        pending, self._pending = list(self._pending), {}
+        if self.started:
+            if ray.is_initialized():
+                ray.shutdown()
+            return
+        for ref in pending:  # a Ray the caller runs: leave it up, ask its tasks to stop
+            try:
                 ray.cancel(ref)
-            ray.wait(list(self._pending), num_returns=len(self._pending), timeout=CANCEL_GRACE_S)
-            for ref in self._pending:
-                try:
-                    ray.cancel(ref, force=True)
-                except Exception:
-                    pass
-            self._pending.clear()
-        if self.started and ray.is_initialized():
-            ray.shutdown()
+            except Exception:
+                pass
 
 
 def _local_ip_towards(address: str) -> str | None:

@@ -158,7 +158,7 @@ def run_campaign(spec_path: str | Path, out: str | Path | None = None, *, addres
                 journal.append(row)
                 n_failed += failed(row)
                 # Runs per minute since the first row (not counting Ray's start-up and the workers' imports).
-                rate = "-" if i == 1 else f"{(i - 1) / max(time.monotonic() - t_first, 1e-9) * 60.0:.0f}"
+                rate = "-" if i < 5 else f"{(i - 1) / max(time.monotonic() - t_first, 1e-9) * 60.0:.0f}"
                 bar.update(task_id, advance=1, failed=n_failed, rate=rate)
     except KeyboardInterrupt:
         interrupted = True
