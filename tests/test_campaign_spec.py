@@ -199,3 +199,20 @@ def test_ray_is_imported_by_campaigns_only() -> None:
             "hil.campaign.executor, hil.experiments.common; print('ray' in sys.modules)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert done.stdout.strip() == "False"
+
+
+def test_an_ordering_over_matched_pairs_and_a_bad_one_refused(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from hil.campaign.report import ordering_stats
+    from hil.campaign.spec import Ordering
+
+    # Two plants x two schemes x one seed: the pairs are the rows equal in everything but the scheme.
+    rows = [{"seed": 1, "plant": p, "run.scheme": s, "e.1": e}
+            for p, s, e in (("a", "CT3", 1.0), ("a", "IJC3", 2.0), ("b", "CT3", 3.0), ("b", "IJC3", 1.5))]
+    o = Ordering(name="CT3 < IJC3", metric="e.1", lower={"run.scheme": "CT3"}, higher={"run.scheme": "IJC3"})
+    st = ordering_stats(rows, ["plant", "run.scheme"], o)
+    assert st["pairs"] == 2 and st["holds"] == 0.5 and sorted(st["margins"]) == [0.5, 2.0]
+    spec = _spec(tmp_path, '[axes]\n"run.scheme" = ["CT3", "IJC3"]\n[[report.orderings]]\nname = "x"\n'
+                           'metric = "max_pos_error_rad.1"\nlower = { "run.schemes" = "CT3" }\n'
+                           'higher = { "run.scheme" = "IJC3" }\n')
+    assert main(["campaign", str(spec), "--dry-run"]) == 2
+    assert capsys.readouterr().err.startswith("hil: config error: report.orderings.0.lower:")

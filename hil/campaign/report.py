@@ -102,6 +102,10 @@ def write_report(out: Path, spec: CampaignSpec, runs: list[Run], rows: list[dict
     if faults:
         lines += faults[0]
         figs += faults[1]
+    if spec.report and spec.report.orderings:
+        sec, f = _orderings_section(plt, out, ok_rows, axes, spec.report)
+        lines += sec
+        figs += f
     if len(numeric_axes) >= 2:
         rep = spec.report or ReportSection()
         m = _map_figures(plt, out, ok_rows, rows, numeric_axes[:2], [a for a in axes if a not in numeric_axes[:2]],
@@ -264,3 +268,63 @@ def _map_figures(plt: Any, out: Path, ok: list[dict[str, Any]], rows: list[dict[
         plt.close(fig)
         files.append(name)
     return files
+
+
+def ordering_stats(rows: list[dict[str, Any]], axes: list[str], o: Any) -> dict[str, Any]:
+    """One ordering over the campaign: the pairs of runs that differ only in the axes it names (and agree on
+    every other axis and the seed), how often lower < higher, and the margins higher / lower."""
+    named = set(o.lower) | set(o.higher)
+    rest = [a for a in axes if a not in named]
+
+    def match(r: dict[str, Any], sel: dict[str, Any]) -> bool:
+        return all(_key(r.get(k)) == _key(v) for k, v in sel.items())
+
+    def key(r: dict[str, Any]) -> tuple:
+        return (r.get("seed"), *(_key(r.get(a)) for a in rest))
+
+    lows = {key(r): r for r in rows if match(r, o.lower)}
+    margins, holds = [], 0
+    for r in rows:
+        if match(r, o.higher) and key(r) in lows:
+            lo, hi = _num(lows[key(r)].get(o.metric)), _num(r.get(o.metric))
+            if lo is None or hi is None:
+                continue
+            holds += lo < hi
+            margins.append(hi / lo if lo > 0 else math.inf)
+    n = len(margins)
+    finite = [m for m in margins if math.isfinite(m)]
+    return {"pairs": n, "holds": holds / n if n else None, "margins": finite,
+            "margin_p50": float(np.median(finite)) if finite else None,
+            "margin_p5": float(np.percentile(finite, 5)) if finite else None,
+            "margin_min": min(finite) if finite else None}
+
+
+def _orderings_section(plt: Any, out: Path, rows: list[dict[str, Any]], axes: list[str],
+                       rep: ReportSection) -> tuple[list[str], list[str]]:
+    lines = ["## Orderings", "", "Each ordering over the pairs of runs that differ only in what it names (the "
+             "other axes and the seed equal): how often it holds, and its margin (the higher run's metric over "
+             "the lower's; above 1 it holds).", "",
+             "| ordering | metric | pairs | holds | margin p50 | p5 | min |", "|---|---|---|---|---|---|---|"]
+    stats = [(o, ordering_stats(rows, axes, o)) for o in rep.orderings]
+
+    def f(x: float | None) -> str:
+        return "-" if x is None else f"{x:.2f}"
+
+    for o, st in stats:
+        held = "-" if st["holds"] is None else f"{100 * st['holds']:.0f} %"
+        lines.append(f"| {o.name} | `{o.metric}` | {st['pairs']} | {held} | {f(st['margin_p50'])} | "
+                     f"{f(st['margin_p5'])} | {f(st['margin_min'])} |")
+    shown = [(o, st) for o, st in stats if st["margins"]]
+    if not shown:
+        return [*lines, ""], []
+    fig, ax = plt.subplots(figsize=(7.5, 0.32 * len(shown) + 1.2))
+    ax.boxplot([st["margins"] for _, st in shown], vert=False, tick_labels=[o.name for o, _ in shown])
+    ax.axvline(1.0, color="red", lw=1)
+    ax.set_xscale("log")
+    ax.set_xlabel("margin: higher / lower (above 1: the ordering holds)")
+    ax.tick_params(axis="y", labelsize=7)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out / "fig_orderings.png", dpi=90)
+    plt.close(fig)
+    return [*lines, "", "![orderings](fig_orderings.png)", ""], ["fig_orderings.png"]

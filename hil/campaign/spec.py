@@ -151,6 +151,11 @@ class CampaignSpec(_Strict):
             for s in self.seeds:
                 if not 0 <= s <= 65535:
                     raise ValueError(f"seeds: {s} outside 0..65535 (run.seed)")
+        for i, o in enumerate(self.report.orderings if self.report else ()):
+            for side in ("lower", "higher"):
+                for key in getattr(o, side):
+                    if key not in self.axes:
+                        raise ValueError(f"report.orderings.{i}.{side}: {key!r} is not an axis of this campaign")
         for key in self.axes:
             if not key or any(not part for part in key.split(".")):
                 raise ValueError(f"axes: {key!r} is not a dotted config key")
@@ -175,11 +180,22 @@ class CampaignSpec(_Strict):
         return (CONFIGS / self.base).resolve()
 
 
+class Ordering(_Strict):
+    """A claim that one metric is lower under one set of axis values than under another, everything else
+    equal: how often it holds over the campaign, and by what margin (higher / lower)."""
+
+    name: str = Field(min_length=1)
+    metric: str = Field(min_length=1)  # a column: "max_pos_error_rad.1" (joint 2)
+    lower: dict[str, Any] = Field(min_length=1)  # axis key -> value: {"run.scheme" = "CT3"}
+    higher: dict[str, Any] = Field(min_length=1)
+
+
 class ReportSection(_Strict):
     # The two-axis map's boundary: where `metric` crosses `threshold` (or the run stopped, when `stops`).
     metric: str = "max_pos_error_rad"
     threshold: float = 0.1
     stops: bool = True
+    orderings: list[Ordering] = Field(default_factory=list)
 
 
 CampaignSpec.model_rebuild()
