@@ -98,7 +98,7 @@ def write_report(out: Path, spec: CampaignSpec, runs: list[Run], rows: list[dict
             if f:
                 figs.append(f)
                 lines += [f"![{name} against {axis}]({f})", ""]
-    faults = _fault_section(plt, out, runs, rows)
+    faults = _fault_section(plt, out, runs, rows, [a for a in categorical if a != "faults"])
     if faults:
         lines += faults[0]
         figs += faults[1]
@@ -174,15 +174,17 @@ def _slug(s: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in s).strip("_")[:60]
 
 
-def fault_stats(runs: list[Run], rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """Per fault kind (the first fault of each run): runs, detection rate, latency percentiles in cycles,
-    how often a safe state or an e-stop came."""
+def fault_stats(runs: list[Run], rows: list[dict[str, Any]], split: list[str] | None = None
+                ) -> dict[str, dict[str, Any]]:
+    """Per fault kind (the first fault of each run), and per value of the `split` axes (a scheme): runs,
+    detection rate, latency percentiles in cycles, how often a safe state or an e-stop came."""
     kind_of = {r.run_id: (r.config.get("faults") or [{}])[0].get("kind") for r in runs}
     per: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for row in rows:
         k = kind_of.get(row["run_id"])
         if k is not None and not failed(row):
-            per[k].append(row)
+            label = " ".join([k, *(str(row.get(a)) for a in split or ())])
+            per[label].append(row)
     stats = {}
     for kind, rs in sorted(per.items()):
         lat = [v for r in rs if (v := _num(r.get("faults.0.detection_latency_cycles"))) is not None]
@@ -197,13 +199,15 @@ def fault_stats(runs: list[Run], rows: list[dict[str, Any]]) -> dict[str, dict[s
     return stats
 
 
-def _fault_section(plt: Any, out: Path, runs: list[Run], rows: list[dict[str, Any]]) -> tuple[list[str], list[str]]:
-    stats = fault_stats(runs, rows)
+def _fault_section(plt: Any, out: Path, runs: list[Run], rows: list[dict[str, Any]],
+                   split: list[str]) -> tuple[list[str], list[str]]:
+    stats = fault_stats(runs, rows, split)
     if not stats:
         return [], []
-    lines = ["## Faults", "", "Per fault kind: how often it was detected, the detection latency (cycles from the "
-             "fault's first cycle), how often a joint reached its safe state and the supervisor stopped the run.", "",
-             "| fault | runs | detected | latency p50 | p99 | max | safe state | e-stop |",
+    by = f" and {', '.join(f'`{a}`' for a in split)}" if split else ""
+    lines = ["## Faults", "", f"Per fault kind{by}: how often it was detected, the detection latency (cycles from "
+             "the fault's first cycle), how often a joint reached its safe state and the supervisor stopped the run.",
+             "", "| fault | runs | detected | latency p50 | p99 | max | safe state | e-stop |",
              "|---|---|---|---|---|---|---|---|"]
 
     def f(x: float | None) -> str:
@@ -213,12 +217,13 @@ def _fault_section(plt: Any, out: Path, runs: list[Run], rows: list[dict[str, An
         lines.append(f"| {kind} | {s['runs']} | {100 * s['detected']:.0f} % | {f(s['latency_p50'])} | "
                      f"{f(s['latency_p99'])} | {f(s['latency_max'])} | {100 * s['safe_state']:.0f} % | "
                      f"{100 * s['e_stop']:.0f} % |")
-    fig, ax = plt.subplots(figsize=(max(6, 0.55 * len(stats)), 3.4))
+    fig, ax = plt.subplots(figsize=(max(6, 0.3 * len(stats)), 3.8))
     kinds = [k for k in stats if stats[k]["latencies"]]
     if kinds:
         ax.boxplot([stats[k]["latencies"] for k in kinds], tick_labels=kinds, showfliers=True)
         ax.set_ylabel("detection latency (cycles)")
-        ax.tick_params(axis="x", rotation=40, labelsize=7)
+        ax.set_yscale("symlog", linthresh=1)
+        ax.tick_params(axis="x", rotation=70, labelsize=6)
         ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(out / "fig_fault_latency.png", dpi=90)
