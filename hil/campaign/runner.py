@@ -181,7 +181,12 @@ def run_campaign(spec_path: str | Path, out: str | Path | None = None, *, addres
         return EXIT_INTERRUPTED
     from hil.campaign.report import write_report
 
-    report = write_report(out, spec, runs, rows, metrics)
+    try:
+        report = write_report(out, spec, runs, rows, metrics)
+    except Exception as exc:  # a report that cannot be drawn loses nothing: the table is complete
+        console.print(f"campaign: the report failed ({type(exc).__name__}: {exc}); every row is in "
+                      f"{out / table.TABLE}")
+        return 1
     console.print(f"campaign: wrote {report}")
     return 0
 
