@@ -201,6 +201,8 @@ def fault_stats(runs: list[Run], rows: list[dict[str, Any]], split: list[str] | 
 
 def _fault_section(plt: Any, out: Path, runs: list[Run], rows: list[dict[str, Any]],
                    split: list[str]) -> tuple[list[str], list[str]]:
+    if not any(k.startswith("faults.0.") for r in rows for k in r):  # the campaign keeps no fault metric
+        return [], []
     stats = fault_stats(runs, rows, split)
     if not stats:
         return [], []
