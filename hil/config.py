@@ -641,20 +641,26 @@ def load_config(path: str | Path | None = None) -> RunConfig:
     return parse_config(raw, source=str(path))
 
 
-def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
-    """One TOML config as a dict. `base = "other.toml"` (relative to the file) reads that one first
-    and lays this file's tables over it, so that a variant states only what it changes."""
+def read_toml(path: Path, missing: str) -> dict:
+    """A TOML file as a dict; every way it can fail is a ConfigError naming the file (`missing`: what to say
+    when it does not exist). Run configs and campaign specs read theirs here."""
     try:
         with open(path, "rb") as fh:
-            raw = tomllib.load(fh)
+            return tomllib.load(fh)
     except FileNotFoundError as exc:
-        raise ConfigError(str(path), "no such config file") from exc
+        raise ConfigError(str(path), missing) from exc
     except OSError as exc:
         raise ConfigError(str(path), f"cannot read: {exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), f"not valid TOML: {exc}") from exc
     except UnicodeDecodeError as exc:
         raise ConfigError(str(path), f"not UTF-8 text (byte {exc.start}); a TOML file must be UTF-8") from exc
+
+
+def _read_toml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """One TOML config as a dict. `base = "other.toml"` (relative to the file) reads that one first
+    and lays this file's tables over it, so that a variant states only what it changes."""
+    raw = read_toml(path, "no such config file")
     if "base_dir" in raw:
         raise ConfigError("base_dir", "unknown key")
     base = raw.pop("base", None)

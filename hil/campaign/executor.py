@@ -14,6 +14,7 @@ A task's failure (an exception, a crashed worker) is its row's error; the execut
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import time
@@ -82,13 +83,8 @@ class RayExecutor:
         # a campaign of 10^5 runs would hold 10^5 task specs), and Ctrl-C has little to cancel.
         window = 2 * self.capacity()
         largest = max((n["cpus"] or 0 for n in self.nodes()), default=1) or 1
-        exhausted = False
         while True:
-            while not exhausted and len(self._pending) < window:
-                t = next(todo, None)
-                if t is None:
-                    exhausted = True
-                    break
+            for t in itertools.islice(todo, window - len(self._pending)):  # nothing once todo is spent
                 cpus = min(t.cpus, largest)  # more than any node has would wait for ever
                 ref = self._remote.options(num_cpus=cpus, max_retries=0, name=f"hil-run-{t.run_id}").remote(t)
                 self._pending[ref] = t
@@ -159,13 +155,8 @@ class LocalExecutor:
 
         todo = iter(tasks)
         window = 2 * self.jobs
-        exhausted = False
         while True:
-            while not exhausted and len(self._pending) < window:
-                t = next(todo, None)
-                if t is None:
-                    exhausted = True
-                    break
+            for t in itertools.islice(todo, window - len(self._pending)):
                 self._pending[self._pool.submit(run_task, t)] = t
             if not self._pending:
                 return

@@ -25,7 +25,6 @@ Every key is checked before any run starts; a bad one exits 2 naming it (`axes."
 from __future__ import annotations
 
 import math
-import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
@@ -241,18 +240,10 @@ def _named(err: ConfigError) -> ConfigError:
 
 
 def load_spec(path: str | Path) -> CampaignSpec:
+    from hil.config import read_toml
+
     path = Path(path)
-    try:
-        with open(path, "rb") as fh:
-            raw = tomllib.load(fh)
-    except FileNotFoundError as exc:
-        raise ConfigError(str(path), "no such campaign spec") from exc
-    except OSError as exc:
-        raise ConfigError(str(path), f"cannot read: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), f"not valid TOML: {exc}") from exc
-    except UnicodeDecodeError as exc:
-        raise ConfigError(str(path), f"not UTF-8 text (byte {exc.start})") from exc
+    raw = read_toml(path, "no such campaign spec")
     if "spec_dir" in raw:
         raise ConfigError("spec_dir", "unknown key")
     return parse_spec(raw, path.resolve().parent)
